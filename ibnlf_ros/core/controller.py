@@ -1,0 +1,234 @@
+"""The adaptive NN task-space controller with an iBLF, as a pure, sampled control law.
+
+Symbols (paper -> code): z = x - x_d (4), omega = dx - alpha (5), alpha (13), phi (18),
+tau_x (19)-(20), W_hat -> ``W`` (3, l), p_hat (3,), S(Z) the RBF vector, Z = [x, dx, alpha,
+dalpha] (12,). The controller knows the kinematics (FK, J) and never the dynamics.
+
+Discretisation (SPEC section 2): at sample k, tau is computed from the measured (q, dq) and
+the reference at t_k and held until the next sample; W and p_hat follow forward Euler with
+the measured sample interval, i.e. at sample k they first advance by dt_k = t_k - t_{k-1}
+along the derivative computed at sample k-1, then the command is computed.
+
+``step`` takes explicit time (dt) and never reads a clock. All arrays may carry one leading
+batch dimension (N robots simulated together); a single robot uses shape (3,).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import iblf
+from .errors import NonFiniteInputError, ParameterError, ReferenceError_, ShapeError
+from .kinematics import RRPKinematics
+from .rbf import RBFNetwork, RBFParams
+from .validate import positive_vector
+
+__all__ = ['ControllerParams', 'AdaptiveState', 'StepDiagnostics', 'IblfController']
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    kc: np.ndarray                   # constraint half-widths [m]: |x_i| < kc_i
+    kz: np.ndarray                   # kappa_z (13)
+    kw: np.ndarray                   # diagonal of K_omega (17)
+    gamma: np.ndarray                # Gamma_i (22)
+    sigma: np.ndarray                # sigma_i leakage (22)
+    sigma_p: np.ndarray              # sigma_p,i leakage (23)
+    delta: np.ndarray                # tanh widths (20)
+    effort_limit: np.ndarray         # per joint [N m, N m, N]
+    p_hat_initial: np.ndarray = field(default_factory=lambda: np.full(3, 0.1))
+    weight_initial: float = 0.0
+    max_adaptation_dt: float = 0.01  # a longer gap is capped to this [s]
+    nn: RBFParams = field(default_factory=RBFParams)
+
+    def __post_init__(self) -> None:
+        for name in ('kc', 'kz', 'kw', 'gamma', 'delta', 'effort_limit'):
+            object.__setattr__(self, name, positive_vector(name, getattr(self, name)))
+        for name in ('sigma', 'sigma_p', 'p_hat_initial'):
+            object.__setattr__(self, name, positive_vector(name, getattr(self, name),
+                                                           allow_zero=True))
+        if not np.isfinite(self.weight_initial):
+            raise ParameterError(f'weight_initial must be finite, got {self.weight_initial!r}')
+        if not (np.isfinite(self.max_adaptation_dt) and self.max_adaptation_dt > 0.0):
+            raise ParameterError(f'max_adaptation_dt must be finite and > 0, got '
+                                 f'{self.max_adaptation_dt!r}')
+        if not isinstance(self.nn, RBFParams):
+            raise ParameterError(f'nn must be RBFParams, got {type(self.nn).__name__}')
+
+
+class AdaptiveState:
+    """Mutable adaptive state: W (N, 3, l), p_hat (N, 3) and the pending derivatives."""
+
+    def __init__(self, params: ControllerParams, batch: int) -> None:
+        self.params = params
+        self.batch = batch
+        self.reset()
+
+    def reset(self) -> None:
+        p, n, l_ = self.params, self.batch, self.params.nn.nodes
+        self.W = np.full((n, 3, l_), float(p.weight_initial))
+        self.p_hat = np.tile(p.p_hat_initial, (n, 1))
+        self.dW = np.zeros_like(self.W)        # derivative from the previous sample
+        self.dp = np.zeros_like(self.p_hat)
+
+
+@dataclass(frozen=True)
+class StepDiagnostics:
+    """Everything a step computed, for monitoring and analysis. Shapes (N, 3) or (N,)."""
+    x: np.ndarray
+    dx: np.ndarray
+    z: np.ndarray
+    omega: np.ndarray
+    alpha: np.ndarray
+    dalpha: np.ndarray
+    tau_x: np.ndarray
+    tau_unsaturated: np.ndarray
+    weight_norms: np.ndarray
+    p_hat: np.ndarray
+    barrier_margin: np.ndarray       # 1 - |x_i| / kc_i
+    saturated: np.ndarray            # bool (N,): some joint hit effort_limit
+    violation: np.ndarray            # bool (N,): some |x_i| >= kc_i; push-back applied
+    adapted_dt: np.ndarray           # the adaptation step actually taken [s], (N,)
+    dt_capped: bool                  # the gap exceeded max_adaptation_dt
+
+
+class IblfController:
+    """Sampled iBLF-NN controller. ``step`` -> (tau, diagnostics)."""
+
+    def __init__(self, params: ControllerParams, kinematics: RRPKinematics | None = None,
+                 batch: int = 1) -> None:
+        self.kinematics = kinematics or RRPKinematics()
+        self.batch = batch
+        self._set(params)
+        self.state = AdaptiveState(params, batch)
+        self.frozen = False
+
+    def _set(self, params: ControllerParams) -> None:
+        self.params = params
+        self.rbf = RBFNetwork(params.nn)
+
+    def set_params(self, params: ControllerParams) -> None:
+        """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
+        if params.nn != self.params.nn:
+            self._set(params)
+            self.state = AdaptiveState(params, self.batch)
+        else:
+            self.params = params
+            self.state.params = params
+
+    def reset_adaptation(self) -> None:
+        self.state.reset()
+
+    def step(self, q, dq, x_ref, dx_ref, ddx_ref, dt: float):
+        """One control sample. Returns (tau, StepDiagnostics); tau has q's shape.
+
+        dt is the measured interval since the previous sample: dt <= 0 means no adaptation
+        step, and a dt above ``max_adaptation_dt`` is capped to it.
+        """
+        p = self.params
+        single = np.ndim(q) == 1
+        q, dq, xd, dxd, ddxd = self._inputs(q, dq, x_ref, dx_ref, ddx_ref)
+        try:
+            dt = float(dt)
+        except (TypeError, ValueError):
+            raise NonFiniteInputError(f'dt must be a number, got {dt!r}') from None
+        if not math.isfinite(dt):
+            raise NonFiniteInputError(f'dt must be finite, got {dt!r}')
+        kc = p.kc
+        if (np.abs(xd) >= kc).any():
+            raise ReferenceError_(f'x_ref {xd.tolist()} leaves the constraint set |x_i| < kc_i = '
+                                  f'{kc.tolist()}')
+        st = self.state
+
+        # forward Euler of (22)-(23) over the measured interval, with the derivative of the
+        # previous sample; no step when dt <= 0 (stamps not increasing)
+        h = min(dt, p.max_adaptation_dt) if dt > 0.0 else 0.0
+        if self.frozen:
+            h = 0.0
+        if h > 0.0:
+            st.W += h * st.dW
+            st.p_hat += h * st.dp
+            np.maximum(st.p_hat, 0.0, out=st.p_hat)     # p_hat estimates a bound: keep >= 0
+
+        x, J = self.kinematics.fk_jacobian(q)
+        dx = (J @ dq[:, :, None])[:, :, 0]
+        margin = 1.0 - np.abs(x) / kc
+        violated_axes = margin <= 0.0
+        violation = violated_axes.any(axis=-1)
+        any_violation = violation.any()
+        xs = np.where(violated_axes, 0.0, x) if any_violation else x   # keep the law finite
+
+        z = x - xd                                                                   # (4)
+        alpha, dalpha, phi = iblf.axis_terms(xs, dx, xd, dxd, ddxd, kc, p.kz)        # (13), (18)
+        omega = dx - alpha                                                           # (5)
+        Z = np.concatenate([x, dx, alpha, dalpha], axis=-1)
+        S = self.rbf(Z)                                                              # (N, l)
+        tanh_w = np.tanh(omega / p.delta)
+        # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
+        tau_x = -p.kw * omega - phi + (st.W @ S[:, :, None])[:, :, 0] - st.p_hat * tanh_w
+        tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                                   # (19) J^T tau_x
+
+        if any_violation:
+            # Outside the barrier the iBLF is undefined: push back inside along -sign(x_i)
+            # on the violated axes, scaled so that the largest joint is at its effort limit.
+            push = np.where(violated_axes, -np.sign(x), 0.0)
+            tp = (push[:, None, :] @ J)[:, 0, :]
+            scale = np.max(np.abs(tp) / p.effort_limit, axis=-1, keepdims=True)
+            tp = tp / np.where(scale > 0.0, scale, np.inf)
+            v = violation[:, None]
+            tau_raw = np.where(v, tp, tau_raw)
+            tau_x = np.where(v, push, tau_x)
+
+        tau = np.clip(tau_raw, -p.effort_limit, p.effort_limit)
+        saturated = (np.abs(tau_raw) > p.effort_limit).any(axis=-1)
+
+        # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or frozen
+        active = ~(saturated | violation)
+        if self.frozen:
+            active[:] = False
+        dW = -p.gamma[:, None] * (S[:, None, :] * omega[:, :, None] + p.sigma[:, None] * st.W)
+        dp = omega * tanh_w - p.sigma_p * st.p_hat
+        if active.all():
+            st.dW, st.dp = dW, dp                                                    # (22), (23)
+        else:
+            a = active[:, None]
+            st.dW = np.where(a[:, :, None], dW, 0.0)
+            st.dp = np.where(a, dp, 0.0)
+
+        diag = StepDiagnostics(
+            x=x, dx=dx, z=z, omega=omega, alpha=alpha, dalpha=dalpha, tau_x=tau_x,
+            tau_unsaturated=tau_raw, weight_norms=np.linalg.norm(st.W, axis=-1),
+            p_hat=st.p_hat.copy(), barrier_margin=margin, saturated=saturated,
+            violation=violation, adapted_dt=np.full(self.batch, h if not self.frozen else 0.0),
+            dt_capped=dt > p.max_adaptation_dt)
+        if not np.isfinite(tau).all():       # cannot happen by construction; never publish NaN
+            raise NonFiniteInputError(f'internal error: non-finite effort {tau.tolist()}')
+        return (tau[0] if single else tau), diag
+
+    def _inputs(self, *values):
+        """Stack (q, dq, x_ref, dx_ref, ddx_ref) to (5, N, 3), checking shape and finiteness."""
+        try:
+            arr = np.array(np.broadcast_arrays(*values), dtype=float)
+        except ValueError:
+            arr = None
+        n = self.batch
+        if arr is None or arr.shape[-1] != 3 or arr.ndim not in (2, 3) or \
+                (arr.ndim == 3 and arr.shape[1] not in (1, n)):
+            shapes = [np.shape(v) for v in values]
+            raise ShapeError(f'q, dq, x_ref, dx_ref, ddx_ref must each have shape (3,) or '
+                             f'({n}, 3), got {shapes}')
+        if arr.ndim == 2:
+            arr = arr[:, None, :]
+        if arr.shape[1] != n:
+            arr = np.broadcast_to(arr, (5, n, 3))
+        if not np.isfinite(arr).all():
+            for name, a in zip(_INPUT_NAMES, arr):
+                if not np.isfinite(a).all():
+                    raise NonFiniteInputError(f'{name} must be finite, got {a.tolist()}')
+        return arr
+
+
+_INPUT_NAMES = ('q', 'dq', 'x_ref', 'dx_ref', 'ddx_ref')

@@ -1,0 +1,128 @@
+"""Gaussian RBF network S(Z) of the paper, with the node layouts users need.
+
+s_j(Z) = exp(-|| (Z - mu_j) / scale ||^2 / eta^2), Z = [x, dx, alpha, dalpha] (12,).
+
+Layouts (``centers``):
+
+- ``literal``: all centres at 0, as the paper prints. Every node is then the same node; kept
+  because it is what the paper did.
+- ``grid``: a tensor grid over the inputs listed in ``grid_inputs``, spanning
+  [range_low, range_high]; the other inputs keep centre 0. ``nodes`` must be a perfect power
+  of the number of grid inputs.
+- ``halton``: a scrambled-free Halton set inside [range_low, range_high] (low discrepancy).
+- ``random``: uniform in [range_low, range_high] with ``seed``.
+
+An ``input_scale`` of 0 removes an input from the distance (the node ignores it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ParameterError
+from .validate import axis_vector
+
+__all__ = ['RBFParams', 'RBFNetwork', 'LAYOUTS', 'N_INPUTS']
+
+N_INPUTS = 12
+LAYOUTS = ('literal', 'grid', 'halton', 'random')
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
+
+
+@dataclass(frozen=True)
+class RBFParams:
+    nodes: int = 512
+    centers: str = 'literal'
+    width: float = 25.0                      # eta^2
+    input_scale: np.ndarray = field(default_factory=lambda: np.ones(N_INPUTS))
+    range_low: np.ndarray = field(default_factory=lambda: -np.ones(N_INPUTS))
+    range_high: np.ndarray = field(default_factory=lambda: np.ones(N_INPUTS))
+    grid_inputs: tuple[int, ...] = (0, 1, 2)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.nodes, (int, np.integer)) or isinstance(self.nodes, bool) \
+                or self.nodes < 1:
+            raise ParameterError(f'nn.nodes must be an integer >= 1, got {self.nodes!r}')
+        if self.centers not in LAYOUTS:
+            raise ParameterError(f'nn.centers must be one of {LAYOUTS}, got {self.centers!r}')
+        if not (np.isfinite(self.width) and self.width > 0.0):
+            raise ParameterError(f'nn.width (eta^2) must be finite and > 0, got {self.width!r}')
+        scale = axis_vector('nn.input_scale', self.input_scale, N_INPUTS)
+        if np.any(scale < 0.0):
+            raise ParameterError(f'nn.input_scale must be >= 0, got {scale.tolist()}')
+        low = axis_vector('nn.range_low', self.range_low, N_INPUTS)
+        high = axis_vector('nn.range_high', self.range_high, N_INPUTS)
+        if np.any(high < low):
+            raise ParameterError(f'nn.range_high must be >= nn.range_low on every input, got '
+                                 f'low={low.tolist()} high={high.tolist()}')
+        object.__setattr__(self, 'input_scale', scale)
+        object.__setattr__(self, 'range_low', low)
+        object.__setattr__(self, 'range_high', high)
+        gi = tuple(int(i) for i in self.grid_inputs)
+        if self.centers == 'grid':
+            if not gi or any(i < 0 or i >= N_INPUTS for i in gi) or len(set(gi)) != len(gi):
+                raise ParameterError(f'nn.grid_inputs must be distinct indices in 0..11, '
+                                     f'got {list(gi)}')
+            per = round(self.nodes ** (1.0 / len(gi)))
+            if per ** len(gi) != self.nodes:
+                raise ParameterError(f'nn.nodes must be a perfect power of len(grid_inputs)='
+                                     f'{len(gi)} for a grid, got {self.nodes}')
+        object.__setattr__(self, 'grid_inputs', gi)
+
+    def make_centers(self) -> np.ndarray:
+        """Return the (nodes, 12) centre matrix of this layout."""
+        n, low, high = self.nodes, self.range_low, self.range_high
+        if self.centers == 'literal':
+            return np.zeros((n, N_INPUTS))
+        if self.centers == 'random':
+            rng = np.random.default_rng(self.seed)
+            return low + (high - low) * rng.random((n, N_INPUTS))
+        if self.centers == 'halton':
+            u = np.stack([_van_der_corput(n, p, skip=self.seed + 1) for p in _PRIMES], axis=1)
+            return low + (high - low) * u
+        gi = self.grid_inputs
+        per = round(n ** (1.0 / len(gi)))
+        axes = [np.linspace(low[i], high[i], per) if per > 1 else
+                np.array([0.5 * (low[i] + high[i])]) for i in gi]
+        mesh = np.meshgrid(*axes, indexing='ij')
+        c = np.zeros((n, N_INPUTS))
+        for k, i in enumerate(gi):
+            c[:, i] = mesh[k].ravel()
+        return c
+
+
+def _van_der_corput(n: int, base: int, skip: int) -> np.ndarray:
+    out = np.empty(n)
+    for k in range(n):
+        i, q, denom = k + skip, 0.0, 1.0
+        while i > 0:
+            denom *= base
+            i, r = divmod(i, base)
+            q += r / denom
+        out[k] = q
+    return out
+
+
+class RBFNetwork:
+    """Vectorised evaluation of S(Z) for Z of shape (..., 12)."""
+
+    def __init__(self, params: RBFParams) -> None:
+        self.params = params
+        self.centers = params.make_centers()
+        # fold scale and eta^2 into one weight per input: ||(Z - mu) * k||^2
+        self._k = params.input_scale / np.sqrt(params.width)
+        self._ck = self.centers * self._k            # (l, 12)
+        self._ck2 = np.sum(self._ck ** 2, axis=1)    # (l,)
+
+    @property
+    def nodes(self) -> int:
+        return self.params.nodes
+
+    def __call__(self, Z: np.ndarray) -> np.ndarray:
+        """S(Z): shape (..., l). Uses |a - b|^2 = |a|^2 - 2 a.b + |b|^2 (one matmul)."""
+        zk = Z * self._k
+        d2 = np.sum(zk * zk, axis=-1)[..., None] - 2.0 * (zk @ self._ck.T) + self._ck2
+        return np.exp(-np.maximum(d2, 0.0))

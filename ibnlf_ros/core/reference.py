@@ -1,0 +1,161 @@
+"""Task-space reference trajectories: x_d(t), dx_d(t), ddx_d(t), each (..., 3).
+
+- ``Sinusoid``: x_d = offset + sin_amp sin(w t) + cos_amp cos(w t); the paper's (35) is
+  offset [0.2, 0, 0], cos_amp [0, -1, 0], sin_amp [0, 0, 1], w = pi.
+- ``Waypoints``: rest-to-rest quintic (minimum-jerk) time law between waypoints; a set-point
+  is one waypoint, a line two.
+- ``PointTrajectory``: the joint_trajectory_controller semantics used by the controller node:
+  points (t_i, x_i, v_i, a_i), quintic Hermite between points, hold the last position with
+  zero velocity after the end, and the first point before the start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ReferenceError_
+from .validate import axis_vector
+
+__all__ = ['Sinusoid', 'Waypoints', 'PointTrajectory', 'make_reference', 'check_inside',
+           'REFERENCE_TYPES']
+
+
+def _as_t(t):
+    return np.asarray(t, dtype=float)[..., None]
+
+
+@dataclass(frozen=True)
+class Sinusoid:
+    offset: np.ndarray
+    sin_amp: np.ndarray
+    cos_amp: np.ndarray
+    omega: np.ndarray          # [rad/s] per axis
+
+    def sample(self, t):
+        wt = self.omega * _as_t(t)
+        s, c = np.sin(wt), np.cos(wt)
+        w = self.omega
+        x = self.offset + self.sin_amp * s + self.cos_amp * c
+        dx = w * (self.sin_amp * c - self.cos_amp * s)
+        ddx = -w * w * (self.sin_amp * s + self.cos_amp * c)
+        return x, dx, ddx
+
+    def bounds(self, t0, t1):
+        """Exact per-axis max |x_d| (the amplitude of the sum of sin and cos)."""
+        return np.abs(self.offset) + np.hypot(self.sin_amp, self.cos_amp)
+
+
+def _quintic_hermite(tau, h, p0, v0, a0, p1, v1, a1):
+    """Quintic through (p, v, a) at both ends of a segment of length h, at s = tau / h."""
+    s = tau / h
+    s2, s3 = s * s, s * s * s
+    s4, s5 = s3 * s, s3 * s2
+    h2 = h * h
+    # basis functions and their first/second derivatives w.r.t. s
+    H = [1 - 10 * s3 + 15 * s4 - 6 * s5, s - 6 * s3 + 8 * s4 - 3 * s5,
+         0.5 * (s2 - 3 * s3 + 3 * s4 - s5), 10 * s3 - 15 * s4 + 6 * s5,
+         -4 * s3 + 7 * s4 - 3 * s5, 0.5 * (s3 - 2 * s4 + s5)]
+    dH = [-30 * s2 + 60 * s3 - 30 * s4, 1 - 18 * s2 + 32 * s3 - 15 * s4,
+          0.5 * (2 * s - 9 * s2 + 12 * s3 - 5 * s4), 30 * s2 - 60 * s3 + 30 * s4,
+          -12 * s2 + 28 * s3 - 15 * s4, 0.5 * (3 * s2 - 8 * s3 + 5 * s4)]
+    ddH = [-60 * s + 180 * s2 - 120 * s3, -36 * s + 96 * s2 - 60 * s3,
+           0.5 * (2 - 18 * s + 36 * s2 - 20 * s3), 60 * s - 180 * s2 + 120 * s3,
+           -24 * s + 84 * s2 - 60 * s3, 0.5 * (6 * s - 24 * s2 + 20 * s3)]
+    coeff = [p0, v0 * h, a0 * h2, p1, v1 * h, a1 * h2]
+    x = sum(b[..., None] * c for b, c in zip(H, coeff))
+    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / h
+    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / h2
+    return x, dx, ddx
+
+
+class PointTrajectory:
+    """Points (times (K,), x (K,3), v (K,3), a (K,3)) with quintic Hermite interpolation."""
+
+    def __init__(self, times, positions, velocities=None, accelerations=None) -> None:
+        t = np.asarray(times, dtype=float)
+        x = np.asarray(positions, dtype=float)
+        if t.ndim != 1 or t.size == 0:
+            raise ReferenceError_(f'a trajectory needs at least one point, got times {t!r}')
+        if x.shape != (t.size, 3):
+            raise ReferenceError_(f'positions must have shape ({t.size}, 3), got {x.shape}')
+        v = np.zeros_like(x) if velocities is None else np.asarray(velocities, dtype=float)
+        a = np.zeros_like(x) if accelerations is None else np.asarray(accelerations, dtype=float)
+        for name, arr in (('velocities', v), ('accelerations', a)):
+            if arr.shape != x.shape:
+                raise ReferenceError_(f'{name} must have shape {x.shape}, got {arr.shape}')
+        for name, arr in (('time_from_start', t), ('positions', x), ('velocities', v),
+                          ('accelerations', a)):
+            if not np.all(np.isfinite(arr)):
+                raise ReferenceError_(f'{name} must be finite, got {arr.tolist()}')
+        if np.any(np.diff(t) <= 0.0):
+            raise ReferenceError_(f'time_from_start must increase strictly, got {t.tolist()}')
+        self.t, self.x, self.v, self.a = t, x, v, a
+
+    @property
+    def end_time(self) -> float:
+        return float(self.t[-1])
+
+    def sample(self, t):
+        t = np.asarray(t, dtype=float)
+        tt = np.clip(t, self.t[0], self.t[-1])
+        k = np.clip(np.searchsorted(self.t, tt, side='right') - 1, 0, max(self.t.size - 2, 0))
+        if self.t.size == 1:
+            x = np.broadcast_to(self.x[0], t.shape + (3,)).copy()
+            return x, np.zeros_like(x), np.zeros_like(x)
+        h = self.t[k + 1] - self.t[k]
+        x, dx, ddx = _quintic_hermite(tt - self.t[k], h, self.x[k], self.v[k], self.a[k],
+                                      self.x[k + 1], self.v[k + 1], self.a[k + 1])
+        outside = ((t < self.t[0]) | (t > self.t[-1]))[..., None]
+        # before the first point: hold it; after the last: hold its position, zero velocity
+        dx = np.where(outside, 0.0, dx)
+        ddx = np.where(outside, 0.0, ddx)
+        return x, dx, ddx
+
+    def bounds(self, t0=None, t1=None, samples_per_segment: int = 32):
+        """Per-axis max |x_d| over the whole trajectory, by dense sampling of each segment."""
+        if self.t.size == 1:
+            return np.abs(self.x[0])
+        u = np.linspace(0.0, 1.0, samples_per_segment + 1)
+        ts = (self.t[:-1, None] + np.diff(self.t)[:, None] * u).ravel()
+        return np.max(np.abs(self.sample(ts)[0]), axis=0)
+
+
+class Waypoints(PointTrajectory):
+    """Rest-to-rest minimum-jerk segments through waypoints at the given times."""
+
+    def __init__(self, times, positions) -> None:
+        super().__init__(times, positions)
+
+
+def check_inside(ref, kc, t0: float = 0.0, t1: float = 0.0) -> None:
+    """Raise ReferenceError_ unless |x_d,i| < kc_i everywhere (the iBLF needs it)."""
+    peak = ref.bounds(t0, t1)
+    kc = np.asarray(kc, dtype=float)
+    if np.any(peak >= kc):
+        axes = [i + 1 for i in np.flatnonzero(peak >= kc)]
+        raise ReferenceError_(f'reference leaves the constraint set on axis {axes}: max |x_d| = '
+                              f'{peak.tolist()}, expected < kc = {kc.tolist()}')
+
+
+REFERENCE_TYPES = ('sinusoid', 'waypoints')
+
+
+def make_reference(spec: Mapping):
+    """Build a reference from the ``reference`` node's parameters (see config/)."""
+    kind = spec.get('type', 'sinusoid')
+    if kind == 'sinusoid':
+        return Sinusoid(offset=axis_vector('offset', spec.get('offset', [0.0] * 3)),
+                        sin_amp=axis_vector('sin_amplitude', spec.get('sin_amplitude', [0.0] * 3)),
+                        cos_amp=axis_vector('cos_amplitude', spec.get('cos_amplitude', [0.0] * 3)),
+                        omega=axis_vector('omega', spec.get('omega', [0.0] * 3)))
+    if kind == 'waypoints':
+        times = np.asarray(spec.get('waypoint_times', []), dtype=float)
+        flat = np.asarray(spec.get('waypoints', []), dtype=float)
+        if flat.size != 3 * times.size or times.size == 0:
+            raise ReferenceError_(f'waypoints must hold 3 numbers per entry of waypoint_times '
+                                  f'({times.size} times), got {flat.size} numbers')
+        return Waypoints(times, flat.reshape(-1, 3))
+    raise ReferenceError_(f'reference type must be one of {REFERENCE_TYPES}, got {kind!r}')

@@ -1,0 +1,172 @@
+"""One schema per node: each parameter's type, default, description, bounds, read_only.
+
+Everything else derives from it: the ROS declarations (``ibnlf_ros.ros_params``), the
+validation of a whole set (``validate``), the defaults YAML (``to_yaml``) and the README
+table (``to_markdown``). Pure Python, no ROS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+__all__ = ['ParamSpec', 'validate', 'defaults', 'to_yaml', 'to_markdown', 'TYPES']
+
+TYPES = ('bool', 'int', 'double', 'string', 'int_array', 'double_array', 'string_array')
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    type: str
+    default: object
+    description: str
+    unit: str = ''
+    read_only: bool = False
+    length: int | None = None          # arrays: exact length
+    min: float | None = None           # numbers and number arrays: element bounds
+    max: float | None = None
+    min_exclusive: bool = False        # True: values must be > min
+    choices: tuple | None = None
+
+    def __post_init__(self) -> None:
+        if self.type not in TYPES:
+            raise ValueError(f'{self.name}: type must be one of {TYPES}, got {self.type!r}')
+        err = self.check(self.default)
+        if err:
+            raise ValueError(f'default of {err}')
+
+    @property
+    def is_array(self) -> bool:
+        return self.type.endswith('_array')
+
+    def check(self, value) -> str | None:
+        """Return None when ``value`` is valid, else a reason naming the parameter."""
+        n = self.name
+        base = self.type.removesuffix('_array')
+        items = value if self.is_array else [value]
+        if self.is_array:
+            if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+                return f'{n}: expected an array of {base}, got {value!r}'
+            if self.length is not None and len(value) != self.length:
+                return f'{n}: expected length {self.length}, got length {len(value)}'
+        for v in items:
+            if base == 'bool' and not isinstance(v, bool):
+                return f'{n}: expected a bool, got {v!r}'
+            if base == 'int' and (isinstance(v, bool) or not isinstance(v, int)):
+                return f'{n}: expected an integer, got {v!r}'
+            if base == 'double':
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    return f'{n}: expected a number, got {v!r}'
+                if not math.isfinite(v):
+                    return f'{n}: expected finite numbers, got {list(items) if self.is_array else v}'
+            if base == 'string' and not isinstance(v, str):
+                return f'{n}: expected a string, got {v!r}'
+            if base in ('int', 'double'):
+                if self.min is not None and (v < self.min or (self.min_exclusive and v == self.min)):
+                    op = '>' if self.min_exclusive else '>='
+                    return f'{n}: expected every value {op} {self.min:g}, got {value!r}'
+                if self.max is not None and v > self.max:
+                    return f'{n}: expected every value <= {self.max:g}, got {value!r}'
+            if self.choices is not None and v not in self.choices:
+                return f'{n}: expected one of {list(self.choices)}, got {v!r}'
+        return None
+
+
+def _index(schema: Sequence[ParamSpec]) -> dict[str, ParamSpec]:
+    return {s.name: s for s in schema}
+
+
+def defaults(schema: Sequence[ParamSpec]) -> dict[str, object]:
+    return {s.name: (list(s.default) if s.is_array else s.default) for s in schema}
+
+
+def validate(schema: Sequence[ParamSpec], values: Mapping[str, object],
+             allow_read_only: bool = True) -> list[str]:
+    """Reasons why ``values`` (a partial set) is invalid; empty when it is valid.
+
+    Integers are accepted where doubles are expected, as ROS YAML often writes 5 for 5.0.
+    """
+    idx = _index(schema)
+    errors = []
+    for name, value in values.items():
+        spec = idx.get(name)
+        if spec is None:
+            errors.append(f'{name}: unknown parameter')
+            continue
+        if spec.read_only and not allow_read_only:
+            errors.append(f'{name}: read-only, it cannot change while the node runs')
+            continue
+        err = spec.check(value)
+        if err:
+            errors.append(err)
+    return errors
+
+
+def merge(schema: Sequence[ParamSpec], values: Mapping[str, object],
+          section: str = '') -> dict[str, object]:
+    """Defaults overlaid with ``values``; raises ValueError listing every bad entry."""
+    errors = validate(schema, values)
+    if errors:
+        where = f' in {section}' if section else ''
+        raise ValueError(f'invalid parameters{where}: ' + '; '.join(errors))
+    out = defaults(schema)
+    out.update(values)
+    return out
+
+
+def _yaml_value(v) -> str:
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        r = repr(v)
+        return r if ('.' in r or 'e' in r or 'n' in r) else r + '.0'
+    if isinstance(v, str):
+        return f"'{v}'"
+    if isinstance(v, (list, tuple)):
+        return '[' + ', '.join(_yaml_value(x) for x in v) + ']'
+    return str(v)
+
+
+def to_yaml(schema: Sequence[ParamSpec], node_name: str) -> str:
+    """A ROS parameters file with every default, keyed by node name, comments from the schema."""
+    lines = [f'# Defaults of node {node_name}, generated from its schema. Do not edit by hand:',
+             '# regenerate with `python -m ibnlf_ros.params --yaml`.',
+             f'{node_name}:', '  ros__parameters:']
+    tree: dict = {}
+    for s in schema:
+        parts = s.name.split('.')
+        node = tree
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = s
+
+    def emit(node, indent):
+        for key, val in node.items():
+            pad = '  ' * indent
+            if isinstance(val, dict):
+                lines.append(f'{pad}{key}:')
+                emit(val, indent + 1)
+            else:
+                unit = f' [{val.unit}]' if val.unit else ''
+                ro = ' (read-only)' if val.read_only else ''
+                lines.append(f'{pad}# {val.description}{unit}{ro}')
+                lines.append(f'{pad}{key}: {_yaml_value(val.default)}')
+    emit(tree, 2)
+    return '\n'.join(lines) + '\n'
+
+
+def to_markdown(schema: Sequence[ParamSpec]) -> str:
+    rows = ['| parameter | type | default | unit | live | description |',
+            '|---|---|---|---|---|---|']
+    for s in schema:
+        d = _yaml_value(s.default)
+        bounds = ''
+        if s.min is not None:
+            bounds = f' Values {">" if s.min_exclusive else ">="} {s.min:g}.'
+        if s.choices:
+            bounds += ' One of ' + ', '.join(f'`{c}`' for c in s.choices) + '.'
+        rows.append(f'| `{s.name}` | {s.type}{f"[{s.length}]" if s.length else ""} | `{d}` | '
+                    f'{s.unit} | {"no" if s.read_only else "yes"} | {s.description}.{bounds} |')
+    return '\n'.join(rows) + '\n'

@@ -1,0 +1,114 @@
+"""Reports: the four-panel figure of the paper's Fig. 1, the metrics file and the table.
+
+I/O only; the numbers come from ``ibnlf_ros.core.metrics``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ['write_figure', 'write_metrics', 'format_table', 'format_comparison', 'RunSeries']
+
+AXES = ('x1', 'x2', 'x3')
+
+
+class RunSeries(dict):
+    """Time series of one run: t, x, x_ref, z, tau, weight_norms (+ kc, label)."""
+
+
+def write_metrics(path: Path, metrics: Mapping | Sequence[Mapping]) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(metrics, indent=2, allow_nan=False) + '\n')
+    return path
+
+
+def _fmt(v):
+    if v is None:
+        return '-'
+    if isinstance(v, float):
+        return f'{v:.4g}'
+    return str(v)
+
+
+_ROWS = (('rms_z', 'RMS z (window) [m]'), ('max_abs_z', 'max |z| (window) [m]'),
+         ('max_abs_x_over_kc', 'max |x|/kc'), ('min_barrier_margin', 'min barrier margin'),
+         ('peak_tau', 'peak tau'), ('rms_tau', 'RMS tau'),
+         ('final_weight_norms', 'final |W_i|'), ('settling_time', 'settling time [s]'))
+
+
+def format_table(m: Mapping) -> str:
+    w = m.get('window', [0, 0])
+    lines = [f"scenario {m.get('scenario', '')}: {m.get('duration', 0):.3f} s, window "
+             f"[{w[0]:.3f}, {w[1]:.3f}] s, violations {m.get('violations')}, weights bounded "
+             f"{m.get('weights_bounded')}",
+             f"{'metric':<24}{'axis 1':>12}{'axis 2':>12}{'axis 3':>12}"]
+    for key, label in _ROWS:
+        vals = m.get(key, [None] * 3)
+        lines.append(f'{label:<24}' + ''.join(f'{_fmt(v):>12}' for v in vals))
+    return '\n'.join(lines)
+
+
+def format_comparison(items: Sequence[Mapping]) -> str:
+    """Side-by-side table of several runs or gain segments: one column per run."""
+    labels = [str(m.get('label', m.get('scenario', f'run {i}'))) for i, m in enumerate(items)]
+    width = max(14, *(len(s) + 2 for s in labels))
+    head = f"{'metric':<30}" + ''.join(f'{s:>{width}}' for s in labels)
+    lines = [head]
+    for key, label in _ROWS + (('violations', 'violations'),):
+        for ax in range(3):
+            vals = []
+            for m in items:
+                v = m.get(key)
+                vals.append(v[ax] if isinstance(v, list) else (v if ax == 0 else ''))
+            if key == 'violations' and ax > 0:
+                continue
+            name = label if key == 'violations' else f'{label} {ax + 1}'
+            lines.append(f'{name:<30}' + ''.join(f'{_fmt(v):>{width}}' for v in vals))
+    return '\n'.join(lines)
+
+
+def write_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
+    """Fig. 1 of the paper: (a) x, x_d and +-kc; (b) z; (c) tau; (d) |W_i|. Runs overlay."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(4, 3, figsize=(13, 10), sharex=True)
+    colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
+    for r, run in enumerate(runs):
+        t = np.asarray(run['t'])
+        c = colors[r % len(colors)]
+        lab = run.get('label', '')
+        ls = '-' if r == 0 else '--'
+        for i in range(3):
+            axs[0, i].plot(t, run['x'][:, i], color=c, ls=ls, lw=1.2, label=f'x {lab}'.strip())
+            if r == 0:
+                axs[0, i].plot(t, run['x_ref'][:, i], color='k', lw=0.8, ls=':', label='x_d')
+                kc = run['kc'][i]
+                for s in (1, -1):
+                    axs[0, i].axhline(s * kc, color='r', lw=0.8)
+            axs[1, i].plot(t, run['z'][:, i], color=c, ls=ls, lw=1.0, label=lab)
+            axs[2, i].plot(t, run['tau'][:, i], color=c, ls=ls, lw=0.8, label=lab)
+            axs[3, i].plot(t, run['weight_norms'][:, i], color=c, ls=ls, lw=1.0, label=lab)
+    names = ('(a) x_%d, x_d%d, +-kc_%d [m]', '(b) z_%d [m]', '(c) tau_%d', '(d) |W_%d|')
+    for row, fmt in enumerate(names):
+        for i in range(3):
+            n = fmt.count('%d')
+            axs[row, i].set_title(fmt % ((i + 1,) * n), fontsize=9)
+            axs[row, i].grid(True, lw=0.3)
+    axs[0, 0].legend(fontsize=7, loc='best')
+    if len(runs) > 1:
+        axs[1, 0].legend(fontsize=7, loc='best')
+    for i in range(3):
+        axs[3, i].set_xlabel('t [s]')
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

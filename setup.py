@@ -1,0 +1,38 @@
+"""ament_python package ibnlf_ros: the iBLF-NN controller, the simulated plant, tools."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'ibnlf_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config/scenarios', glob('config/scenarios/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='ibnlf_ros maintainers',
+    maintainer_email='maintainers@ibnlf-ros.invalid',
+    description='Adaptive NN task-space control with an integral barrier Lyapunov functional',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'controller = ibnlf_ros.nodes.controller_node:main',
+            'plant = sim_plant.plant_node:main',
+            'reference = ibnlf_ros.nodes.reference_node:main',
+            'record = ibnlf_ros.nodes.recorder:main',
+            'analyze = ibnlf_ros.analyze:main',
+            'simulate = sim_plant.simulate:main',
+            'montecarlo = sim_plant.montecarlo:main',
+            'demo = ibnlf_ros.demo:main',
+        ],
+    },
+)

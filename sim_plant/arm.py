@@ -1,0 +1,70 @@
+"""The simulated arm as the plant node and the offline simulator both step it.
+
+``SimulatedArm`` owns the true state, the measurement noise stream and the uncertainty knobs
+(payload step, disturbance), so that a lockstep ROS run and an offline run integrate the very
+same way. Batched: N arms at once (Monte Carlo), each with its own payload.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .dynamics import RRPDynamics
+from .integrator import check_state, rk4_hold
+from .params import PlantConfig
+
+__all__ = ['SimulatedArm']
+
+
+class SimulatedArm:
+    def __init__(self, config: PlantConfig, q0=None, dq0=None, payloads=None) -> None:
+        self.config = config
+        if q0 is None:
+            q0, dq0 = config.initial_state()
+        self.q = np.array(q0, dtype=float)
+        self.dq = np.zeros_like(self.q) if dq0 is None else np.array(dq0, dtype=float)
+        self._payloads = None if payloads is None else np.asarray(payloads, dtype=float)
+        self._stepped = False
+        self.dyn = RRPDynamics(config.dynamics, self._payload_array(0.0))
+        self.rng = np.random.default_rng(config.noise_seed)
+        self.step_index = 0          # the state is at t = step_index * dt
+        self.applied = np.zeros_like(self.q)
+
+    def _payload_array(self, extra: float):
+        base = 0.0 if self._payloads is None else self._payloads
+        if self._payloads is None and extra == 0.0:
+            return None
+        return np.asarray(base, dtype=float) + extra
+
+    @property
+    def t(self) -> float:
+        return self.step_index * self.config.dt
+
+    @property
+    def stamp_ns(self) -> int:
+        """Exact sim time in integer nanoseconds (what the header stamp carries)."""
+        return int(round(self.step_index * self.config.dt * 1e9))
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured (q, qd), with the configured Gaussian noise."""
+        sq, sv = self.config.noise
+        q, dq = self.q, self.dq
+        if sq > 0.0:
+            q = q + self.rng.normal(0.0, sq, q.shape)
+        if sv > 0.0:
+            dq = dq + self.rng.normal(0.0, sv, dq.shape)
+        return q, dq
+
+    def advance(self, tau_cmd: np.ndarray) -> None:
+        """Integrate one sample with tau held; raises PlantDivergedError naming t and state."""
+        c = self.config
+        tau = np.clip(np.asarray(tau_cmd, dtype=float), -c.effort_limit, c.effort_limit)
+        if self.t >= c.disturbance_start:
+            tau = tau + c.disturbance
+        self.applied = tau
+        if 0.0 <= c.payload_step_time <= self.t and not self._stepped:
+            self._stepped = True
+            self.dyn = RRPDynamics(c.dynamics, self._payload_array(c.payload_step_mass))
+        self.q, self.dq = rk4_hold(self.dyn, self.q, self.dq, tau, c.dt, c.substeps)
+        self.step_index += 1
+        check_state(self.t, self.q, self.dq)

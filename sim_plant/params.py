@@ -1,0 +1,115 @@
+"""Parameter schema of the plant node ``plant`` and its mapping to the model."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from ibnlf_ros.core.kinematics import RRPKinematics
+from ibnlf_ros.core.schema import ParamSpec, merge
+
+from .dynamics import RRPDynamicsParams
+
+__all__ = ['PLANT_SCHEMA', 'PLANT_NODE', 'plant_config_from', 'PlantConfig', 'MODES']
+
+PLANT_NODE = 'plant'
+MODES = ('lockstep', 'realtime')
+_P = ParamSpec
+
+
+def _v3(name, default, desc, unit='', **kw):
+    return _P(name, 'double_array', list(default), desc, unit, length=3, **kw)
+
+
+PLANT_SCHEMA = (
+    _P('model', 'string', 'rrp', 'Robot model', read_only=True, choices=('rrp',)),
+    _v3('masses', [1.0, 0.85, 1.0], 'Link masses m1, m2, m3', 'kg', min=0.0, min_exclusive=True,
+        read_only=True),
+    _P('l1', 'double', 0.3, 'Length l1', 'm', min=0.0, min_exclusive=True, read_only=True),
+    _P('l2', 'double', 0.4, 'Length l2 (inertia only)', 'm', min=0.0, min_exclusive=True,
+       read_only=True),
+    _P('gravity', 'double', 9.8, 'Gravity along -x1', 'm/s^2', min=0.0, read_only=True),
+    _P('friction_viscous', 'double', 2.0, 'Viscous friction f_v', min=0.0, read_only=True),
+    _P('friction_coulomb', 'double', 1.5, 'Coulomb friction f_c', min=0.0, read_only=True),
+    _P('friction_epsilon', 'double', 0.01, 'Smoothing eps_c of tanh(qd/eps_c)', 'rad/s',
+       min=0.0, min_exclusive=True, read_only=True),
+    _P('payload', 'double', 0.0, 'Payload added to m3', 'kg', min=0.0, read_only=True),
+    _P('mass_scale', 'double', 1.0, 'Factor on m1, m2, m3', min=0.0, min_exclusive=True,
+       read_only=True),
+    _P('friction_scale', 'double', 1.0, 'Factor on f_v and f_c', min=0.0, read_only=True),
+    _v3('disturbance', [0.0, 0.0, 0.0], 'Additive joint torque disturbance', 'N m, N m, N',
+        read_only=True),
+    _P('disturbance_start', 'double', 0.0, 'Sim time the disturbance begins', 's', min=0.0,
+       read_only=True),
+    _P('payload_step_time', 'double', -1.0, 'Sim time of a payload step; negative: none', 's',
+       read_only=True),
+    _P('payload_step_mass', 'double', 0.0, 'Mass added to m3 at payload_step_time', 'kg',
+       min=0.0, read_only=True),
+    _P('noise_position_std', 'double', 0.0, 'Std of Gaussian noise on the measured q', min=0.0,
+       read_only=True),
+    _P('noise_velocity_std', 'double', 0.0, 'Std of Gaussian noise on the measured qd', min=0.0,
+       read_only=True),
+    _P('noise_seed', 'int', 0, 'Seed of the measurement noise', min=0, read_only=True),
+    _P('dt', 'double', 0.001, 'Sample period (controller rate)', 's', min=0.0,
+       min_exclusive=True, read_only=True),
+    _P('substeps', 'int', 4, 'RK4 substeps per sample', min=1, read_only=True),
+    _P('initial_space', 'string', 'task', 'Initial state given in task space (via IK) or joint '
+       'space', read_only=True, choices=('task', 'joint')),
+    _v3('initial_position', [0.21, 0.64, 0.84], 'Initial x (task) or q (joint)', read_only=True),
+    _v3('initial_velocity', [0.0, 0.0, 0.0], 'Initial dx (task) or qd (joint)', read_only=True),
+    _P('mode', 'string', 'lockstep', 'lockstep: wait for the answer to each state; realtime: '
+       'wall-clock timer with the latest command held', read_only=True, choices=MODES),
+    _P('command_timeout', 'double', 5.0, 'lockstep: wall time to wait for a command before '
+       'reporting a missing controller', 's', min=0.0, min_exclusive=True, read_only=True),
+    _v3('effort_limit', [1000.0, 1000.0, 1000.0], 'Actuator torque limits (commands are '
+        'clipped)', 'N m, N m, N', min=0.0, min_exclusive=True, read_only=True),
+    _P('joints', 'string_array', ['joint1', 'joint2', 'joint3'], 'Joint names (q1, q2, q3)',
+       read_only=True, length=3),
+    _P('duration', 'double', 0.0, 'Stop after this much sim time; 0 runs forever', 's',
+       min=0.0, read_only=True),
+    _P('wait_for_subscribers', 'int', 1, 'lockstep: subscribers of /joint_states to wait for',
+       min=0, read_only=True),
+)
+
+
+class PlantConfig:
+    """Validated plant parameters, split into model, initial state and run settings."""
+
+    def __init__(self, values: Mapping[str, object]) -> None:
+        v = merge(PLANT_SCHEMA, values, PLANT_NODE)
+        self.values = v
+        self.dynamics = RRPDynamicsParams(
+            masses=np.array(v['masses'], dtype=float), l1=float(v['l1']), l2=float(v['l2']),
+            gravity=float(v['gravity']), friction_viscous=float(v['friction_viscous']),
+            friction_coulomb=float(v['friction_coulomb']),
+            friction_epsilon=float(v['friction_epsilon']), payload=float(v['payload']),
+            mass_scale=float(v['mass_scale']), friction_scale=float(v['friction_scale']))
+        self.dt = float(v['dt'])
+        self.substeps = int(v['substeps'])
+        self.effort_limit = np.array(v['effort_limit'], dtype=float)
+        self.disturbance = np.array(v['disturbance'], dtype=float)
+        self.disturbance_start = float(v['disturbance_start'])
+        self.payload_step_time = float(v['payload_step_time'])
+        self.payload_step_mass = float(v['payload_step_mass'])
+        self.noise = (float(v['noise_position_std']), float(v['noise_velocity_std']))
+        self.noise_seed = int(v['noise_seed'])
+        self.joints = list(v['joints'])
+        self.mode = v['mode']
+        self.command_timeout = float(v['command_timeout'])
+        self.duration = float(v['duration'])
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q0, qd0); a task-space initial state goes through IK and J^{-1} (solve)."""
+        pos = np.array(self.values['initial_position'], dtype=float)
+        vel = np.array(self.values['initial_velocity'], dtype=float)
+        if self.values['initial_space'] == 'joint':
+            return pos, vel
+        kin = RRPKinematics(self.dynamics.l1)
+        q0 = kin.ik(pos)
+        dq0 = np.linalg.solve(kin.jacobian(q0), vel) if np.any(vel) else np.zeros(3)
+        return q0, dq0
+
+
+def plant_config_from(values: Mapping[str, object]) -> PlantConfig:
+    return PlantConfig(values)
