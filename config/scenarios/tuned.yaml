@@ -43,11 +43,11 @@ plant:
     initial_velocity: [0.0, 0.0, 0.0]   # the paper's second "x = [0, 0, 0]" is dx(0) (SPEC)
     dt: 0.001                           # controller sample 1 ms (SPEC section 4)
     substeps: 4                         # RK4 substeps per sample (SPEC section 4)
-    effort_limit: [1000.0, 1000.0, 1000.0]
+    effort_limit: [1000.0, 1000.0, 1000.0]  # SPEC: actuator limits; the paper has none
 reference:
   ros__parameters:
     type: 'sinusoid'                    # x_d = [0.2, -cos(pi t), sin(pi t)] (35)
-    offset: [0.2, 0.0, 0.0]
-    sin_amplitude: [0.0, 0.0, 1.0]
-    cos_amplitude: [0.0, -1.0, 0.0]
+    offset: [0.2, 0.0, 0.0]             # x_d1 = 0.2 (35)
+    sin_amplitude: [0.0, 0.0, 1.0]      # x_d3 = sin(pi t) (35)
+    cos_amplitude: [0.0, -1.0, 0.0]     # x_d2 = -cos(pi t) (35)
     omega: [3.141592653589793, 3.141592653589793, 3.141592653589793]  # pi [rad/s]

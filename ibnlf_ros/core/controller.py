@@ -21,7 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import iblf
-from .errors import NonFiniteInputError, ParameterError, ReferenceError_, ShapeError
+from .errors import (
+    ImplausibleInputError,
+    NonFiniteInputError,
+    ParameterError,
+    ReferenceError_,
+    ShapeError,
+)
 from .kinematics import RRPKinematics
 from .rbf import RBFNetwork, RBFParams
 from .validate import positive_vector
@@ -224,11 +230,16 @@ class IblfController:
             arr = arr[:, None, :]
         if arr.shape[1] != n:
             arr = np.broadcast_to(arr, (5, n, 3))
-        if not np.isfinite(arr).all():
+        if not (np.abs(arr) < PLAUSIBLE_LIMIT).all():      # also catches NaN
             for name, a in zip(_INPUT_NAMES, arr):
                 if not np.isfinite(a).all():
                     raise NonFiniteInputError(f'{name} must be finite, got {a.tolist()}')
+                if not (np.abs(a) < PLAUSIBLE_LIMIT).all():
+                    raise ImplausibleInputError(f'{name} must be within +-{PLAUSIBLE_LIMIT:g}, '
+                                                f'got {a.tolist()}')
         return arr
 
 
+# beyond this no joint, velocity or reference is physical, and the law would overflow
+PLAUSIBLE_LIMIT = 1e6
 _INPUT_NAMES = ('q', 'dq', 'x_ref', 'dx_ref', 'ddx_ref')

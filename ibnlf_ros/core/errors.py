@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 __all__ = ['ParameterError', 'NonFiniteInputError', 'ShapeError', 'UnreachableError',
-           'ScenarioError', 'ReferenceError_']
+           'ScenarioError', 'ReferenceError_', 'ImplausibleInputError']
 
 
 class ParameterError(ValueError):
@@ -16,6 +16,10 @@ class ShapeError(ValueError):
 
 class NonFiniteInputError(ValueError):
     """A NaN or inf reached the core. The message names the input."""
+
+
+class ImplausibleInputError(ValueError):
+    """A finite input is far outside anything physical (it would overflow the law)."""
 
 
 class UnreachableError(ValueError):

@@ -1,0 +1,88 @@
+"""Closed-loop simulations asserting the paper's claims, and that `tuned` learns."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ibnlf_ros.core.metrics import METRIC_KEYS
+from sim_plant.montecarlo import run_montecarlo
+from sim_plant.simulate import metrics_of, simulate
+
+
+@pytest.fixture(scope='module')
+def paper_run(paper):
+    return simulate(paper)
+
+
+def test_paper_never_leaves_the_box(paper, paper_run):
+    m = metrics_of(paper, paper_run)
+    assert m['violations'] == 0
+    assert np.all(np.array(m['max_abs_x_over_kc']) < 1.0)
+    assert np.count_nonzero(paper_run['violation']) == 0
+
+
+def test_paper_error_settles_to_a_small_bounded_band(paper, paper_run):
+    z = paper_run['z']
+    t = paper_run['t']
+    late = t >= 6.0
+    # from |z| up to 1.6 m at the start to a band of a few cm, and no growth within the band
+    assert np.max(np.abs(z[t < 0.1])) > 1.0
+    assert np.all(np.max(np.abs(z[late]), axis=0) < [0.03, 0.2, 0.2])
+    first, second = np.abs(z[(t >= 6) & (t < 8)]), np.abs(z[t >= 8])
+    assert np.all(second.max(axis=0) <= 1.1 * first.max(axis=0))
+
+
+def test_paper_weights_stay_bounded_and_torque_matches_spec(paper, paper_run):
+    m = metrics_of(paper, paper_run)
+    assert m['weights_bounded']
+    assert np.all(np.isfinite(paper_run['weight_norms']))
+    assert max(m['peak_tau']) == pytest.approx(57, abs=1.5)      # SPEC section 4: about 57
+
+
+@pytest.mark.slow
+def test_tuned_cuts_late_rms_by_50x_against_paper_on_20s(paper, tuned):
+    p20, t20 = paper.with_duration(20.0), tuned.with_duration(20.0)
+    mp_, mt = metrics_of(p20, simulate(p20)), metrics_of(t20, simulate(t20))
+    assert mt['violations'] == 0
+    assert mp_['rms_z_total'] / mt['rms_z_total'] >= 50.0
+    assert np.all(np.array(mp_['rms_z']) / np.array(mt['rms_z']) >= 50.0)
+    assert mt['weights_bounded']
+    # learning shows: the weights grew far beyond the literal preset's
+    assert min(mt['final_weight_norms']) > 10 * max(mp_['final_weight_norms'])
+
+
+@pytest.mark.slow
+def test_montecarlo_random_starts_and_payloads_never_violate(tuned):
+    r = run_montecarlo(tuned.with_duration(10.0), n=20, seed=1, max_payload=0.5)
+    assert len(r['violations']) == 20
+    assert np.all(r['violations'] == 0), r['violations']
+    assert np.all(r['max_abs_x_over_kc'] < 1.0)
+    assert r['payload'].max() <= 0.5 and r['payload'].min() >= 0.0
+
+
+def test_simulate_command_writes_the_contract(tmp_path):
+    out = tmp_path / 'sim'
+    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--out', str(out),
+                          '--duration', '1.5'], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert 'RMS z (window)' in res.stdout and 'sim time' in res.stderr
+    m = json.loads((out / 'metrics.json').read_text())
+    for key in METRIC_KEYS:
+        assert key in m
+    assert m['scenario'] == 'paper' and m['duration'] == pytest.approx(1.5)
+    assert m['window'] == pytest.approx([0.0, 1.5])
+    for key in ('rms_z', 'max_abs_z', 'max_abs_x_over_kc', 'min_barrier_margin', 'peak_tau',
+                'rms_tau', 'final_weight_norms', 'settling_time'):
+        assert len(m[key]) == 3
+    png = (out / 'figure.png').read_bytes()
+    assert png[:8] == b'\x89PNG\r\n\x1a\n' and len(png) > 20000
+
+
+def test_simulate_refuses_an_unknown_scenario(tmp_path):
+    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'nope', '--out',
+                          str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert "unknown scenario 'nope': expected one of ['paper', 'tuned']" in res.stderr

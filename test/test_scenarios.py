@@ -1,0 +1,54 @@
+"""Scenario files: the one loader, the paper's numbers, bad files refused with the reason."""
+
+import numpy as np
+import pytest
+
+from ibnlf_ros.core.errors import ScenarioError
+from ibnlf_ros.scenario import load_scenario
+from sim_plant.params import PlantConfig
+
+
+def test_paper_scenario_holds_the_papers_numbers(paper):
+    p = paper.controller_params
+    assert paper.duration == 10.0
+    assert p.kc.tolist() == [0.25, 1.3, 1.3]
+    assert p.kz.tolist() == [5.0] * 3 and p.kw.tolist() == [100.0, 10.0, 10.0]
+    assert p.gamma.tolist() == [100.0] * 3 and p.sigma.tolist() == [1.0] * 3
+    assert p.nn.nodes == 512 and p.nn.centers == 'literal' and p.nn.width == 25.0
+    assert p.delta.tolist() == [0.1] * 3 and p.sigma_p.tolist() == [0.1] * 3
+    cfg = PlantConfig(paper.plant)
+    q0, dq0 = cfg.initial_state()
+    from ibnlf_ros.core.kinematics import RRPKinematics
+    assert np.allclose(RRPKinematics().fk(q0), [0.21, 0.64, 0.84])
+    assert np.all(dq0 == 0) and cfg.dt == 0.001 and cfg.substeps == 4
+    x, _, _ = paper.make_reference().sample(np.array([0.0, 0.5]))
+    assert np.allclose(x, [[0.2, -1.0, 0.0], [0.2, 0.0, 1.0]], atol=1e-15)
+
+
+def test_every_paper_number_has_a_source_comment():
+    from ibnlf_ros.scenario import scenario_dir
+    for line in (scenario_dir() / 'paper.yaml').read_text().splitlines():
+        s = line.strip()
+        if ':' in s and any(ch.isdigit() for ch in s.split(':', 1)[1].split('#')[0]):
+            assert '#' in s, f'no source comment: {s}'
+
+
+@pytest.mark.parametrize('text,msg', [
+    ('[1, 2', 'not valid YAML'),
+    ('- a\n- b\n', 'expected a mapping of node sections'),
+    ('/**: {ros__parameters: {duration: -1.0}}\n', 'duration must be a number > 0'),
+    ('/**: {ros__parameters: {duration: 1.0}}\nibnlf_controller: {ros__parameters: '
+     '{kz: [1.0, 2.0]}}\n', 'kz: expected length 3, got length 2'),
+    ('/**: {ros__parameters: {duration: 1.0}}\nreference: {ros__parameters: '
+     '{offset: [0.3, 0.0, 0.0]}}\n', 'reference leaves the constraint set on axis'),
+])
+def test_bad_scenario_files_are_refused_with_the_reason(tmp_path, text, msg):
+    f = tmp_path / 'bad.yaml'
+    f.write_text(text)
+    with pytest.raises(ScenarioError, match=msg):
+        load_scenario(str(f))
+
+
+def test_missing_scenario_file():
+    with pytest.raises(ScenarioError, match="scenario file '/no/such.yaml' does not exist"):
+        load_scenario('/no/such.yaml')
