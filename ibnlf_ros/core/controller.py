@@ -128,6 +128,11 @@ class IblfController:
     def reset_adaptation(self) -> None:
         self.state.reset()
 
+    def discard_pending(self) -> None:
+        """Drop the pending adaptation step (a fault: nothing integrates across it)."""
+        self.state.dW[...] = 0.0
+        self.state.dp[...] = 0.0
+
     def step(self, q, dq, x_ref, dx_ref, ddx_ref, dt: float):
         """One control sample. Returns (tau, StepDiagnostics); tau has q's shape.
 

@@ -19,8 +19,8 @@ import numpy as np
 from .errors import ReferenceError_
 from .validate import axis_vector
 
-__all__ = ['Sinusoid', 'Waypoints', 'PointTrajectory', 'make_reference', 'check_inside',
-           'REFERENCE_TYPES']
+__all__ = ['Sinusoid', 'Waypoints', 'PointTrajectory', 'ReferenceManager', 'make_reference',
+           'check_inside', 'REFERENCE_TYPES']
 
 
 def _as_t(t):
@@ -53,7 +53,6 @@ def _quintic_hermite(tau, h, p0, v0, a0, p1, v1, a1):
     s = tau / h
     s2, s3 = s * s, s * s * s
     s4, s5 = s3 * s, s3 * s2
-    h2 = h * h
     # basis functions and their first/second derivatives w.r.t. s
     H = [1 - 10 * s3 + 15 * s4 - 6 * s5, s - 6 * s3 + 8 * s4 - 3 * s5,
          0.5 * (s2 - 3 * s3 + 3 * s4 - s5), 10 * s3 - 15 * s4 + 6 * s5,
@@ -64,15 +63,33 @@ def _quintic_hermite(tau, h, p0, v0, a0, p1, v1, a1):
     ddH = [-60 * s + 180 * s2 - 120 * s3, -36 * s + 96 * s2 - 60 * s3,
            0.5 * (2 - 18 * s + 36 * s2 - 20 * s3), 60 * s - 180 * s2 + 120 * s3,
            -24 * s + 84 * s2 - 60 * s3, 0.5 * (6 * s - 24 * s2 + 20 * s3)]
-    coeff = [p0, v0 * h, a0 * h2, p1, v1 * h, a1 * h2]
+    hv = np.asarray(h)[..., None]
+    coeff = [p0, v0 * hv, a0 * hv * hv, p1, v1 * hv, a1 * hv * hv]
     x = sum(b[..., None] * c for b, c in zip(H, coeff))
-    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / h
-    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / h2
+    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / hv
+    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / (hv * hv)
+    return x, dx, ddx
+
+
+def _cubic_hermite(tau, h, p0, v0, p1, v1):
+    s = tau / h
+    s2, s3 = s * s, s * s * s
+    H = [2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2]
+    dH = [6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s]
+    ddH = [12 * s - 6, 6 * s - 4, -12 * s + 6, 6 * s - 2]
+    hv = np.asarray(h)[..., None]
+    coeff = [p0, v0 * hv, p1, v1 * hv]
+    x = sum(b[..., None] * c for b, c in zip(H, coeff))
+    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / hv
+    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / (hv * hv)
     return x, dx, ddx
 
 
 class PointTrajectory:
-    """Points (times (K,), x (K,3), v (K,3), a (K,3)) with quintic Hermite interpolation."""
+    """Points (times (K,), x (K,3), v (K,3), a (K,3)) interpolated as joint_trajectory_controller
+    does in joint space: quintic when accelerations are given, cubic with velocities only,
+    linear with positions only.
+    """
 
     def __init__(self, times, positions, velocities=None, accelerations=None) -> None:
         t = np.asarray(times, dtype=float)
@@ -81,6 +98,7 @@ class PointTrajectory:
             raise ReferenceError_(f'a trajectory needs at least one point, got times {t!r}')
         if x.shape != (t.size, 3):
             raise ReferenceError_(f'positions must have shape ({t.size}, 3), got {x.shape}')
+        self.degree = 1 if velocities is None else (3 if accelerations is None else 5)
         v = np.zeros_like(x) if velocities is None else np.asarray(velocities, dtype=float)
         a = np.zeros_like(x) if accelerations is None else np.asarray(accelerations, dtype=float)
         for name, arr in (('velocities', v), ('accelerations', a)):
@@ -106,8 +124,17 @@ class PointTrajectory:
             x = np.broadcast_to(self.x[0], t.shape + (3,)).copy()
             return x, np.zeros_like(x), np.zeros_like(x)
         h = self.t[k + 1] - self.t[k]
-        x, dx, ddx = _quintic_hermite(tt - self.t[k], h, self.x[k], self.v[k], self.a[k],
-                                      self.x[k + 1], self.v[k + 1], self.a[k + 1])
+        tau = tt - self.t[k]
+        if self.degree == 5:
+            x, dx, ddx = _quintic_hermite(tau, h, self.x[k], self.v[k], self.a[k],
+                                          self.x[k + 1], self.v[k + 1], self.a[k + 1])
+        elif self.degree == 3:
+            x, dx, ddx = _cubic_hermite(tau, h, self.x[k], self.v[k], self.x[k + 1],
+                                        self.v[k + 1])
+        else:
+            slope = (self.x[k + 1] - self.x[k]) / h[..., None]
+            x = self.x[k] + (tau / h)[..., None] * (self.x[k + 1] - self.x[k])
+            dx, ddx = slope, np.zeros_like(slope)
         outside = ((t < self.t[0]) | (t > self.t[-1]))[..., None]
         # before the first point: hold it; after the last: hold its position, zero velocity
         dx = np.where(outside, 0.0, dx)
@@ -127,7 +154,70 @@ class Waypoints(PointTrajectory):
     """Rest-to-rest minimum-jerk segments through waypoints at the given times."""
 
     def __init__(self, times, positions) -> None:
-        super().__init__(times, positions)
+        x = np.asarray(positions, dtype=float)
+        zero = np.zeros_like(x)
+        super().__init__(times, x, zero, zero)
+
+
+class ReferenceManager:
+    """The active task-space reference of the controller, with JTC replacement semantics.
+
+    ``add(start_ns, traj)``: a trajectory replaces the active one from its start time on;
+    ``start_ns=None`` (a zero stamp) means now, i.e. the time of the latest (or, before any,
+    the next) sample. ``sample(t_ns)`` returns (x_d, dx_d, ddx_d); after the end of the last
+    trajectory its last position is held with zero velocity.
+    """
+
+    def __init__(self, hold=None) -> None:
+        self._segments: list[tuple[int, PointTrajectory]] = []
+        self._pending: list[PointTrajectory] = []
+        self._last_t: int | None = None
+
+    @property
+    def active(self) -> bool:
+        return bool(self._segments or self._pending)
+
+    def add(self, start_ns: int | None, traj: PointTrajectory) -> None:
+        if start_ns is None:
+            if self._last_t is None:
+                self._pending.append(traj)
+                return
+            start_ns = self._last_t
+        # a later message with the same or an earlier start replaces what follows its start
+        self._segments = [(s, tr) for s, tr in self._segments if s < start_ns]
+        self._segments.append((start_ns, traj))
+
+    def clear(self) -> None:
+        self._segments.clear()
+        self._pending.clear()
+
+    def _resolve(self, t_ns: int) -> None:
+        for traj in self._pending:
+            self.add(t_ns, traj)
+        self._pending.clear()
+
+    def sample(self, t_ns: int):
+        if self._pending:
+            self._resolve(t_ns)
+        self._last_t = t_ns
+        if not self._segments:
+            raise ReferenceError_('x_ref: no reference received yet')
+        k = 0
+        for i, (s, _) in enumerate(self._segments):
+            if s <= t_ns:
+                k = i
+        # drop segments that a later one has replaced for good
+        if k > 0:
+            self._segments = self._segments[k:]
+        s, traj = self._segments[0]
+        return traj.sample((t_ns - s) * 1e-9)
+
+    def bounds(self) -> np.ndarray:
+        """Per-axis max |x_d| over every stored trajectory (zeros when there is none)."""
+        trajs = [t for _, t in self._segments] + self._pending
+        if not trajs:
+            return np.zeros(3)
+        return np.max([t.bounds() for t in trajs], axis=0)
 
 
 def check_inside(ref, kc, t0: float = 0.0, t1: float = 0.0) -> None:

@@ -1,0 +1,130 @@
+"""Message <-> array conversion for the nodes (thin, no control arithmetic).
+
+Errors are ``MessageError`` with a reason that names the field, the value seen and what was
+expected, for /diagnostics.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from builtin_interfaces.msg import Duration, Time
+from geometry_msgs.msg import Transform, Twist, Vector3
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+
+from ..core.reference import PointTrajectory
+
+__all__ = ['MessageError', 'stamp_ns', 'ns_to_time', 'joint_state_arrays', 'trajectory_from_msg',
+           'trajectory_to_msg', 'command_msg', 'command_stamp']
+
+
+class MessageError(ValueError):
+    """A message that cannot be used; the text says why."""
+
+
+def stamp_ns(t: Time) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def ns_to_time(ns: int) -> Time:
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def joint_state_arrays(msg, joints: Sequence[str]):
+    """(q, dq, stamp_ns) of the named joints, matched by name; MessageError otherwise."""
+    names = list(msg.name)
+    n = len(names)
+    if len(msg.position) != n or len(msg.velocity) != n:
+        raise MessageError(f'JointState arrays have lengths name={n}, position='
+                           f'{len(msg.position)}, velocity={len(msg.velocity)}; expected all '
+                           f'equal')
+    index = {name: i for i, name in enumerate(names)}
+    missing = [j for j in joints if j not in index]
+    if missing:
+        raise MessageError(f'JointState lacks joints {missing}: got names {names}, expected '
+                           f'{list(joints)}')
+    idx = [index[j] for j in joints]
+    q = np.array([msg.position[i] for i in idx], dtype=float)
+    dq = np.array([msg.velocity[i] for i in idx], dtype=float)
+    if not (np.isfinite(q).all() and np.isfinite(dq).all()):
+        raise MessageError(f'JointState not finite: position {q.tolist()}, velocity '
+                           f'{dq.tolist()}')
+    return q, dq, stamp_ns(msg.header.stamp)
+
+
+def _vec(v) -> list[float]:
+    return [v.x, v.y, v.z]
+
+
+def trajectory_from_msg(msg: MultiDOFJointTrajectory):
+    """(start_ns or None for 'now', PointTrajectory); MessageError when malformed."""
+    pts = msg.points
+    if len(pts) == 0:
+        raise MessageError('reference has no points; expected at least one')
+    t, x, v, a = [], [], [], []
+    has_v = all(len(p.velocities) > 0 for p in pts)
+    has_a = has_v and all(len(p.accelerations) > 0 for p in pts)
+    for k, p in enumerate(pts):
+        if len(p.transforms) == 0:
+            raise MessageError(f'reference point {k} has no transforms; expected transforms[0]'
+                               f'.translation = x_d')
+        t.append(p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec)
+        x.append(_vec(p.transforms[0].translation))
+        if has_v:
+            v.append(_vec(p.velocities[0].linear))
+        if has_a:
+            a.append(_vec(p.accelerations[0].linear))
+    try:
+        traj = PointTrajectory(t, x, v if has_v else None, a if has_a else None)
+    except ValueError as exc:
+        raise MessageError(f'reference refused: {exc}') from None
+    start = stamp_ns(msg.header.stamp)
+    return (None if start == 0 else start), traj
+
+
+def trajectory_to_msg(start_ns: int, t: np.ndarray, x: np.ndarray, dx: np.ndarray,
+                      ddx: np.ndarray, frame_id: str = 'world') -> MultiDOFJointTrajectory:
+    msg = MultiDOFJointTrajectory()
+    msg.header.stamp = ns_to_time(start_ns)
+    msg.header.frame_id = frame_id
+    msg.joint_names = ['end_effector']
+    for ti, xi, vi, ai in zip(t, x, dx, ddx):
+        p = MultiDOFJointTrajectoryPoint()
+        tr = Transform()
+        tr.translation = Vector3(x=float(xi[0]), y=float(xi[1]), z=float(xi[2]))
+        tr.rotation.w = 1.0
+        p.transforms = [tr]
+        p.velocities = [Twist(linear=Vector3(x=float(vi[0]), y=float(vi[1]), z=float(vi[2])))]
+        p.accelerations = [Twist(linear=Vector3(x=float(ai[0]), y=float(ai[1]),
+                                                z=float(ai[2])))]
+        ns = int(round(ti * 1e9))
+        p.time_from_start = Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        msg.points.append(p)
+    return msg
+
+
+def command_msg(tau, answered_ns: int | None) -> Float64MultiArray:
+    """Efforts in the joints order. The dimension label carries the stamp of the state it
+    answers (``stamp=<ns>``): the lockstep plant uses it to drop stale answers, and
+    ros2_control's forward_command_controller ignores the layout."""
+    m = Float64MultiArray()
+    m.data = [float(v) for v in tau]
+    label = 'joints' if answered_ns is None else f'stamp={answered_ns}'
+    m.layout.dim = [MultiArrayDimension(label=label, size=len(m.data), stride=len(m.data))]
+    return m
+
+
+def command_stamp(msg: Float64MultiArray) -> int | None:
+    if msg.layout.dim and msg.layout.dim[0].label.startswith('stamp='):
+        try:
+            return int(msg.layout.dim[0].label[6:])
+        except ValueError:
+            return None
+    return None
+
+
+def finite_list(values) -> bool:
+    return all(isinstance(v, float) and math.isfinite(v) for v in values)

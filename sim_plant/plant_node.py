@@ -1,0 +1,260 @@
+"""The simulated robot node ``plant`` (SPEC section 6): lockstep or realtime.
+
+- lockstep (deterministic): publish the state at t_k, wait for the one command that answers
+  it, integrate to t_k + dt, publish /clock and the next state. A missing answer is reported
+  after ``command_timeout`` of wall time and the state is sent again; nothing is integrated
+  with a stale command.
+- realtime: integrate on a wall-clock timer at 1/dt with the latest command held, like a
+  real robot; late or missing commands are counted and reported.
+
+At ``duration`` (if > 0) the node prints a JSON summary line and exits with status 0. A
+diverging state stops it with status 1 and a message naming the time and state.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from ibnlf_ros.core.kinematics import RRPKinematics
+from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time
+from ibnlf_ros.ros_params import declare_schema, read_schema
+
+from .arm import SimulatedArm
+from .dynamics import PlantDivergedError
+from .params import PLANT_NODE, PLANT_SCHEMA, PlantConfig
+
+__all__ = ['PlantNode', 'main']
+
+
+class _Finished(Exception):
+    pass
+
+
+class PlantNode(Node):
+    def __init__(self, **kwargs) -> None:
+        super().__init__(PLANT_NODE, **kwargs)
+        declare_schema(self, PLANT_SCHEMA)
+        values = read_schema(self, PLANT_SCHEMA)
+        try:
+            self.cfg = PlantConfig(values)
+            self.arm = SimulatedArm(self.cfg)
+        except ValueError as exc:
+            raise SystemExit(f'plant: invalid parameters: {exc}') from None
+        self.kin = RRPKinematics(self.cfg.dynamics.l1)
+        self.wait_subs = int(values['wait_for_subscribers'])
+        self.joints = self.cfg.joints
+        self.state_pub = self.create_publisher(JointState, '/joint_states', 10)
+        self.clock_pub = self.create_publisher(Clock, '/clock', 10)
+        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(Float64MultiArray, '/effort_controller/commands',
+                                 self._on_command, 10)
+        self.stats = dict(steps=0, bad_commands=0, stale_answers=0, missing=0, late=0,
+                          timeouts=0, resent_states=0)
+        self._periods: list[float] = []
+        self._latest: np.ndarray | None = None      # latest valid command (realtime)
+        self._fresh = False
+        self._started = False
+        self._waiting_since = None
+        self._finished = False
+        self.exit_code = 0
+        self._last_tick = None
+        self._start_timer = self.create_timer(0.05, self._try_start)
+        if self.cfg.mode == 'lockstep':
+            self._watchdog = self.create_timer(max(self.cfg.command_timeout / 4, 0.01),
+                                               self._check_timeout)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f'{self.cfg.mode} plant, dt {self.cfg.dt:g} s, {self.cfg.substeps} '
+                               f'RK4 substeps, q0 {self.arm.q.tolist()}')
+
+    # -- start: wait for the controller (lockstep) -----------------------------------------
+    def _try_start(self) -> None:
+        if self._started:
+            return
+        subs = self.count_subscribers('/joint_states')
+        pubs = self.count_publishers('/effort_controller/commands')
+        if subs < self.wait_subs or (self.wait_subs > 0 and pubs < 1):
+            return
+        self._started = True
+        self._start_timer.cancel()
+        self.get_logger().info(f'starting: {subs} subscriber(s) on /joint_states, {pubs} '
+                               f'command publisher(s)')
+        self._publish_state()
+        if self.cfg.mode == 'realtime':
+            self._timer = self.create_timer(self.cfg.dt, self._tick)
+
+    # -- commands ------------------------------------------------------------------------
+    def _valid(self, msg: Float64MultiArray) -> np.ndarray | None:
+        data = list(msg.data)
+        if len(data) != 3 or not all(math.isfinite(v) for v in data):
+            self.stats['bad_commands'] += 1
+            self.get_logger().warning(f'command ignored: expected 3 finite efforts in the '
+                                      f'joints order {self.joints}, got {data}',
+                                      throttle_duration_sec=1.0)
+            return None
+        return np.array(data)
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        tau = self._valid(msg)
+        if tau is None or self._finished:
+            return
+        if self.cfg.mode == 'realtime':
+            self._latest, self._fresh = tau, True
+            return
+        if not self._started or self._waiting_since is None:
+            self.stats['stale_answers'] += 1
+            return
+        answered = command_stamp(msg)
+        if answered is not None and answered != self.arm.stamp_ns:
+            self.stats['stale_answers'] += 1      # the answer to an older state
+            return
+        self._waiting_since = None
+        if self._at_end():
+            self._finish()
+        self._advance(tau)
+        self._publish_state()
+
+    def _at_end(self) -> bool:
+        return self.cfg.duration > 0 and \
+            self.arm.step_index >= round(self.cfg.duration / self.cfg.dt)
+
+    def _advance(self, tau: np.ndarray) -> None:
+        try:
+            self.arm.advance(tau)
+        except PlantDivergedError as exc:
+            self.get_logger().error(str(exc))
+            print(f'plant: {exc}', file=sys.stderr, flush=True)
+            self.exit_code = 1
+            self._finish()
+        self.stats['steps'] += 1
+
+    def _check_timeout(self) -> None:
+        if self._waiting_since is None or self._finished:
+            return
+        waited = time.monotonic() - self._waiting_since
+        if waited > self.cfg.command_timeout:
+            self.stats['timeouts'] += 1
+            self.get_logger().error(
+                f'no command answered the state at t = {self.arm.t:.6f} s within '
+                f'{self.cfg.command_timeout:g} s: is the controller running? Not integrating; '
+                'sending the state again')
+            self._publish_diagnostics(missing=True)
+            self.stats['resent_states'] += 1
+            self._publish_state()
+
+    # -- realtime ------------------------------------------------------------------------
+    def _tick(self) -> None:
+        now = time.monotonic()
+        if self._last_tick is not None:
+            self._periods.append(now - self._last_tick)
+        self._last_tick = now
+        if not self._fresh:
+            if self._latest is None:
+                self.stats['missing'] += 1
+            else:
+                self.stats['late'] += 1
+        tau = self._latest if self._latest is not None else np.zeros(3)
+        self._fresh = False
+        if self._at_end():
+            self._finish()
+        self._advance(tau)
+        self._publish_state()
+
+    # -- output --------------------------------------------------------------------------
+    def _publish_clock(self) -> None:
+        self.clock_pub.publish(Clock(clock=ns_to_time(self.arm.stamp_ns)))
+
+    def _publish_state(self) -> None:
+        q, dq = self.arm.measure()
+        stamp = ns_to_time(self.arm.stamp_ns)
+        self._publish_clock()
+        m = JointState()
+        m.header.stamp = stamp
+        m.name = list(self.joints)
+        m.position = q.tolist()
+        m.velocity = dq.tolist()
+        m.effort = self.arm.applied.tolist()
+        self._waiting_since = time.monotonic()
+        self.state_pub.publish(m)
+        x = self.kin.fk(self.arm.q)
+        p = PointStamped()
+        p.header.stamp = stamp
+        p.header.frame_id = 'world'
+        p.point.x, p.point.y, p.point.z = x.tolist()
+        self.ee_pub.publish(p)
+
+    def summary(self) -> dict:
+        per = np.array(self._periods) if self._periods else np.zeros(1)
+        steps = max(self.stats['steps'], 1)
+        return dict(self.stats, mode=self.cfg.mode, sim_time=self.arm.t,
+                    late_or_missing_percent=100.0 * (self.stats['late'] + self.stats['missing'])
+                    / steps,
+                    period_median_ms=float(np.median(per) * 1e3),
+                    period_p99_ms=float(np.percentile(per, 99) * 1e3),
+                    period_max_ms=float(np.max(per) * 1e3))
+
+    def _finish(self) -> None:
+        if self._finished:
+            return
+        self._finished = True
+        self._waiting_since = None
+        print('plant summary: ' + json.dumps(self.summary()), flush=True)
+        raise _Finished()
+
+    def _publish_diagnostics(self, missing: bool = False) -> None:
+        level = DiagnosticStatus.OK
+        msg = f'{self.cfg.mode}: t = {self.arm.t:.3f} s'
+        if missing:
+            level = DiagnosticStatus.ERROR
+            msg = f'no command for the state at t = {self.arm.t:.6f} s: controller missing'
+        elif self.stats['bad_commands']:
+            level = DiagnosticStatus.WARN
+            msg += f'; {self.stats["bad_commands"]} bad commands ignored'
+        st = DiagnosticStatus(level=level, name=f'{self.get_name()}: simulation', message=msg,
+                              hardware_id='sim_plant')
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.summary().items()]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = ns_to_time(self.arm.stamp_ns)
+        self.diag_pub.publish(arr)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = PlantNode()
+    except SystemExit as exc:
+        print(exc, file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    code = 0
+    try:
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    except _Finished:
+        code = node.exit_code
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print('plant summary: ' + json.dumps(node.summary()), flush=True)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
