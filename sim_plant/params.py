@@ -68,8 +68,10 @@ PLANT_SCHEMA = (
        read_only=True, length=3),
     _P('duration', 'double', 0.0, 'Stop after this much sim time; 0 runs forever', 's',
        min=0.0, read_only=True),
-    _P('wait_for_subscribers', 'int', 1, 'lockstep: subscribers of /joint_states to wait for',
-       min=0, read_only=True),
+    _P('wait_for_subscribers', 'int', 1, 'Subscribers of /joint_states to wait for before the '
+       'first state', min=0, read_only=True),
+    _P('start_delay', 'double', 0.0, 'Wall time to wait after the subscribers appeared (lets a '
+       'recorder match every topic)', 's', min=0.0, read_only=True),
 )
 
 

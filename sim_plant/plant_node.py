@@ -55,6 +55,8 @@ class PlantNode(Node):
             raise SystemExit(f'plant: invalid parameters: {exc}') from None
         self.kin = RRPKinematics(self.cfg.dynamics.l1)
         self.wait_subs = int(values['wait_for_subscribers'])
+        self.start_delay = float(values['start_delay'])
+        self._ready_since = None
         self.joints = self.cfg.joints
         self.state_pub = self.create_publisher(JointState, '/joint_states', 10)
         self.clock_pub = self.create_publisher(Clock, '/clock', 10)
@@ -87,6 +89,10 @@ class PlantNode(Node):
         subs = self.count_subscribers('/joint_states')
         pubs = self.count_publishers('/effort_controller/commands')
         if subs < self.wait_subs or (self.wait_subs > 0 and pubs < 1):
+            return
+        if self._ready_since is None:
+            self._ready_since = time.monotonic()
+        if time.monotonic() - self._ready_since < self.start_delay:
             return
         self._started = True
         self._start_timer.cancel()

@@ -1,0 +1,236 @@
+"""``demo --scenario SCENARIO --out DIR [--duration S]``: one scenario through the ROS nodes.
+
+Starts the recorder, the reference, the controller and the plant (lockstep) as separate
+processes, each in its own process group, waits until they are connected, runs the scenario
+to its end showing progress in sim time, stops everything with SIGINT to each group, then
+analyses the bag. DIR/bag/ holds the rosbag2 directory; DIR/ the report (metrics.json,
+figure.png) and DIR/logs/ the nodes' output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .core.errors import ScenarioError
+from .scenario import load_scenario
+
+__all__ = ['main', 'Launcher']
+
+
+def _exe(name: str) -> list[str]:
+    """The installed executable lib/ibnlf_ros/<name> beside this one, else the module."""
+    here = Path(sys.argv[0]).resolve().parent
+    cand = here / name
+    if cand.is_file() and os.access(cand, os.X_OK):
+        return [str(cand)]
+    modules = {'controller': 'ibnlf_ros.nodes.controller_node', 'plant': 'sim_plant.plant_node',
+               'reference': 'ibnlf_ros.nodes.reference_node', 'record': 'ibnlf_ros.nodes.recorder'}
+    return [sys.executable, '-m', modules[name]]
+
+
+class Launcher:
+    """Child processes, each in its own process group; stopped with SIGINT to the group."""
+
+    def __init__(self, logdir: Path, env: dict) -> None:
+        self.logdir = logdir
+        self.env = env
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs = []
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = open(self.logdir / f'{name}.log', 'w')
+        self._logs.append(log)
+        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                             start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def stop(self, name: str, timeout: float = 10.0) -> int | None:
+        p = self.procs.get(name)
+        if p is None:
+            return None
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            if p.poll() is not None:
+                break
+            try:
+                os.killpg(p.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                p.wait(wait)
+            except subprocess.TimeoutExpired:
+                print(f'demo: {name} did not stop on {sig.name}', file=sys.stderr)
+        return p.poll()
+
+    def stop_all(self) -> dict:
+        codes = {name: self.stop(name) for name in reversed(list(self.procs))}
+        for log in self._logs:
+            log.close()
+        return codes
+
+    def tail(self, name: str, n: int = 15) -> str:
+        try:
+            return ''.join((self.logdir / f'{name}.log').read_text().splitlines(True)[-n:])
+        except OSError:
+            return ''
+
+
+def _wait(pred, timeout: float, what: str, spin) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > end:
+            raise TimeoutError(f'timed out after {timeout:g} s waiting for {what}')
+        spin(0.05)
+
+
+def run_demo(scenario: str, out: Path, duration: float | None = None,
+             startup_timeout: float = 60.0, stall_timeout: float = 60.0) -> dict:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    sc = load_scenario(scenario, duration)
+    bag = out / 'bag'
+    if bag.exists():
+        raise FileExistsError(f'{bag} already exists; choose a new --out directory')
+    logdir = out / 'logs'
+    logdir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('ROS_LOG_DIR', str(logdir / 'ros'))
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    params = str(sc.path.resolve())
+    dur = f'duration:={sc.duration!r}'
+    L = Launcher(logdir, env)
+
+    rclpy.init(args=['demo'])
+    node = rclpy.create_node('ibnlf_demo')
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    state = {'t': 0.0, 'ref': False, 'diag': ''}
+
+    def on_clock(m):
+        state['t'] = m.clock.sec + 1e-9 * m.clock.nanosec
+
+    def on_diag(m):
+        for st in m.status:
+            if st.name.startswith('ibnlf_controller'):
+                state['diag'] = st.message
+                for kv in st.values:
+                    if kv.key == 'reference_active' and kv.value == 'True':
+                        state['ref'] = True
+    node.create_subscription(Clock, '/clock', on_clock, 10)
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    spin = lambda s: ex.spin_once(timeout_sec=s)  # noqa: E731
+    t_wall0 = time.monotonic()
+    result = {'scenario': sc.name, 'bag': str(bag), 'out': str(out)}
+    try:
+        print(f'demo: scenario {sc.name} ({sc.path}), {sc.duration:g} s sim time; logs in '
+              f'{logdir}', file=sys.stderr)
+        L.start('record', [*_exe('record'), '-o', str(bag)])
+        _wait(lambda: 'recorder' in node.get_node_names() or not L.alive('record'),
+              startup_timeout, 'the recorder', spin)
+        if not L.alive('record'):
+            raise RuntimeError('the recorder exited at start:\n' + L.tail('record'))
+        L.start('reference', [*_exe('reference'), '--ros-args', '--params-file', params,
+                              '-p', dur, '-p', 'use_sim_time:=true'])
+        L.start('controller', [*_exe('controller'), '--ros-args', '--params-file', params,
+                               '-p', 'use_sim_time:=true', '-p', 'state_decimation:=1'])
+        _wait(lambda: state['ref'] or not L.alive('controller'), startup_timeout,
+              'the controller to accept the reference', spin)
+        if not L.alive('controller'):
+            raise RuntimeError('the controller exited at start:\n' + L.tail('controller'))
+        # the recorder must have picked up the controller's topics before the run starts
+        _wait(lambda: node.count_subscribers('/ibnlf_controller/task_position') >= 1 and
+              node.count_subscribers('/effort_controller/commands') >= 1, startup_timeout,
+              'the recorder to subscribe to the controller', spin)
+        L.start('plant', [*_exe('plant'), '--ros-args', '--params-file', params, '-p', dur,
+                          '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=0.5'])
+        print('demo: all nodes up; running', file=sys.stderr)
+        t_run0 = time.monotonic()
+        last_print, last_t, last_progress = 0.0, -1.0, time.monotonic()
+        while L.alive('plant'):
+            spin(0.05)
+            now = time.monotonic()
+            if state['t'] != last_t:
+                last_t, last_progress = state['t'], now
+            elif now - last_progress > stall_timeout:
+                raise RuntimeError(f'no progress in sim time for {stall_timeout:g} s at t = '
+                                   f'{state["t"]:.3f} s; plant log:\n' + L.tail('plant'))
+            if now - last_print >= 1.0:
+                last_print = now
+                rtf = state['t'] / max(now - t_run0, 1e-9)
+                print(f'\r  sim time {state["t"]:7.3f} / {sc.duration:g} s '
+                      f'({100 * state["t"] / sc.duration:5.1f} %, real-time factor {rtf:.2f})',
+                      end='', file=sys.stderr, flush=True)
+        run_wall = time.monotonic() - t_run0
+        print(f'\r  sim time {state["t"]:7.3f} / {sc.duration:g} s (100.0 %)' + ' ' * 24,
+              file=sys.stderr)
+        if L.procs['plant'].returncode != 0:
+            raise RuntimeError(f'the plant failed (exit {L.procs["plant"].returncode}):\n' +
+                               L.tail('plant'))
+        for _ in range(10):          # let the last messages reach the recorder
+            spin(0.05)
+        result.update(sim_time=state['t'], run_wall=run_wall,
+                      real_time_factor=state['t'] / run_wall)
+    finally:
+        codes = L.stop_all()
+        result['exit_codes'] = codes
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    result['wall'] = time.monotonic() - t_wall0
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='demo', description=__doc__.split('\n\n')[0])
+    ap.add_argument('--scenario', default='paper', help='paper, tuned, or a scenario YAML path')
+    ap.add_argument('--out', type=Path, default=None,
+                    help='output directory (default results/<scenario>-<time>)')
+    ap.add_argument('--duration', type=float, default=None, help='override the duration [s]')
+    a = ap.parse_args(argv)
+    out = a.out or Path('results') / f'{Path(a.scenario).stem}-{time.strftime("%Y%m%d-%H%M%S")}'
+    try:
+        res = run_demo(a.scenario, out, a.duration)
+    except (ScenarioError, FileExistsError) as exc:
+        print(f'demo: {exc}', file=sys.stderr)
+        return 2
+    except (RuntimeError, TimeoutError) as exc:
+        print(f'\ndemo: failed: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('\ndemo: interrupted; nodes stopped', file=sys.stderr)
+        return 130
+    bad = {k: v for k, v in res['exit_codes'].items() if v not in (0, None)}
+    if bad:
+        print(f'demo: warning: nodes exited with {bad}', file=sys.stderr)
+    from .analyze import analyze
+    from .bagread import BagInputError
+    from .report import format_table
+    try:
+        an = analyze([res['bag']], out, scenario=res['scenario'])
+    except BagInputError as exc:
+        print(f'demo: analysis failed: {exc}', file=sys.stderr)
+        return 1
+    print(format_table(an['items'][0]))
+    print(f'demo: {res["sim_time"]:.3f} s of sim time in {res["run_wall"]:.1f} s wall '
+          f'(real-time factor {res["real_time_factor"]:.2f}); total {res["wall"]:.1f} s')
+    print(f'demo: bag    {res["bag"]}')
+    print(f'demo: report {out / "metrics.json"}, {out / "figure.png"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

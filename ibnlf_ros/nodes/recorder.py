@@ -1,0 +1,170 @@
+"""``record -o DIR [TOPIC ...]``: record topics to a rosbag2 directory with one MCAP file.
+
+Like ``ros2 bag record``: with no topic it records every topic, including ones that appear
+later (``/parameter_events`` and ``/rosout`` too). Messages are written as received from raw
+subscriptions, with no deserialise/serialise round trip. SIGINT or SIGTERM close the bag
+cleanly; after a SIGKILL everything flushed (every 10 ms) is still readable and ``analyze``
+recovers it. An existing or unwritable output path is refused at start; a full disk stops
+the recording cleanly and keeps what was written (exit status 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import re
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..bag import BagError, BagWriter, DiskFullError, TopicInfo, qos_yaml
+from ..msgdefs import UnknownTypeError, msgdef
+
+__all__ = ['RecorderNode', 'main']
+
+
+def _msg_class(typename: str):
+    pkg, kind, name = typename.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def _qos_dict(q) -> dict:
+    def dur(d):
+        ns = d.nanoseconds
+        return (ns // 1_000_000_000, ns % 1_000_000_000) if ns < 2 ** 62 else \
+            (9223372036, 854775807)
+    return {'history': int(q.history), 'depth': int(q.depth),
+            'reliability': int(q.reliability), 'durability': int(q.durability),
+            'deadline': dur(q.deadline), 'lifespan': dur(q.lifespan),
+            'liveliness': int(q.liveliness),
+            'liveliness_lease_duration': dur(q.liveliness_lease_duration)}
+
+
+class _Stop(Exception):
+    pass
+
+
+class RecorderNode(Node):
+    def __init__(self, bag: BagWriter, topics: list[str], regex: str | None = None,
+                 **kwargs) -> None:
+        super().__init__('recorder', **kwargs)
+        self.bag = bag
+        self.wanted = set(topics)
+        self.regex = re.compile(regex) if regex else None
+        self.subs = {}
+        self.failed: BagError | None = None
+        self.create_timer(0.1, self._discover)
+        self.create_timer(0.05, self._flush)
+        self._discover()
+
+    def _want(self, name: str) -> bool:
+        if self.wanted:
+            return name in self.wanted
+        if self.regex is not None:
+            return bool(self.regex.search(name))
+        return True
+
+    def _discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self.subs or not self._want(name) or not types:
+                continue
+            typename = types[0]
+            try:
+                cls = _msg_class(typename)
+                text = msgdef(typename)
+            except (ImportError, AttributeError, UnknownTypeError, ValueError) as exc:
+                self.get_logger().warning(f'not recording {name} ({typename}): {exc}',
+                                          throttle_duration_sec=10.0)
+                self.subs[name] = None
+                continue
+            pubs = self.get_publishers_info_by_topic(name)
+            if not pubs:
+                continue
+            profiles = [_qos_dict(p.qos_profile) for p in pubs]
+            latched = all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                          for p in pubs)
+            reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in pubs)
+            qos = QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=1000,
+                reliability=ReliabilityPolicy.RELIABLE if reliable
+                else ReliabilityPolicy.BEST_EFFORT,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL if latched
+                else DurabilityPolicy.VOLATILE)
+            type_hash = str(pubs[0].topic_type_hash) if pubs[0].topic_type_hash else ''
+            try:
+                self.bag.add_topic(TopicInfo(name, typename, text, qos_yaml(profiles),
+                                             type_hash))
+            except BagError as exc:
+                self._fail(exc)
+                return
+            self.subs[name] = self.create_subscription(
+                cls, name, self._writer_for(name), qos, raw=True)
+            self.get_logger().info(f'recording {name} ({typename})')
+
+    def _writer_for(self, name: str):
+        bag = self.bag
+
+        def on_message(data: bytes) -> None:
+            try:
+                bag.write(name, data, time.time_ns())
+            except BagError as exc:
+                self._fail(exc)
+        return on_message
+
+    def _flush(self) -> None:
+        try:
+            self.bag.flush()
+        except BagError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BagError) -> None:
+        self.failed = exc
+        raise _Stop()
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    ros_args = []
+    if '--ros-args' in argv:
+        i = argv.index('--ros-args')
+        argv, ros_args = argv[:i], argv[i:]
+    ap = argparse.ArgumentParser(prog='record', description=__doc__.split('\n\n')[0])
+    ap.add_argument('-o', '--output', required=True, help='bag directory to create')
+    ap.add_argument('-e', '--regex', default=None, help='record topics matching this regex')
+    ap.add_argument('topics', nargs='*', help='topics to record (default: all)')
+    a = ap.parse_args(argv)
+    bag = BagWriter(a.output)
+    try:
+        bag.open()
+    except BagError as exc:
+        print(f'record: {exc}', file=sys.stderr, flush=True)
+        return 2
+    rclpy.init(args=['record', *ros_args])
+    node = RecorderNode(bag, a.topics, a.regex)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    code = 0
+    try:
+        while rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+    except _Stop:
+        code = 3 if isinstance(node.failed, DiskFullError) else 1
+        print(f'record: {node.failed}', file=sys.stderr, flush=True)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        bag.close()
+        print(f'record: closed {bag.path} with {bag.count} messages on {len(bag.topics)} '
+              'topics', file=sys.stderr, flush=True)
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
