@@ -12,6 +12,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -88,7 +89,9 @@ class ControllerNode(Node):
                                  REFERENCE_QOS)
         self.create_service(Trigger, '~/reset_adaptation', self._on_reset)
         self.create_service(SetBool, '~/freeze_adaptation', self._on_freeze)
-        self.create_timer(values['diagnostics_period'], self._publish_diagnostics)
+        # diagnostics are for people: on the steady clock, so they flow before sim time runs
+        self.create_timer(values['diagnostics_period'], self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._stale_timer = self.create_timer(min(self.state_timeout / 2.0, 0.05),
                                               self._check_stale)
         self.get_logger().info(f'ready: joints {self.joints}, kc {params.kc.tolist()}, '
