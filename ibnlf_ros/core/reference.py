@@ -168,37 +168,36 @@ class ReferenceManager:
     trajectory its last position is held with zero velocity.
     """
 
-    def __init__(self, hold=None) -> None:
+    def __init__(self) -> None:
         self._segments: list[tuple[int, PointTrajectory]] = []
-        self._pending: list[PointTrajectory] = []
+        self._early: list[tuple[int | None, PointTrajectory]] = []   # before the first sample
         self._last_t: int | None = None
 
     @property
     def active(self) -> bool:
-        return bool(self._segments or self._pending)
+        return bool(self._segments or self._early)
 
     def add(self, start_ns: int | None, traj: PointTrajectory) -> None:
-        if start_ns is None:
-            if self._last_t is None:
-                self._pending.append(traj)
-                return
-            start_ns = self._last_t
-        # a later message with the same or an earlier start replaces what follows its start
+        if self._last_t is None:
+            # "now" is not known before the first sample: keep the arrival order and replay
+            self._early.append((start_ns, traj))
+            return
+        self._insert(self._last_t if start_ns is None else start_ns, traj)
+
+    def _insert(self, start_ns: int, traj: PointTrajectory) -> None:
+        # a trajectory replaces whatever was to follow from its start time on
         self._segments = [(s, tr) for s, tr in self._segments if s < start_ns]
         self._segments.append((start_ns, traj))
 
     def clear(self) -> None:
         self._segments.clear()
-        self._pending.clear()
-
-    def _resolve(self, t_ns: int) -> None:
-        for traj in self._pending:
-            self.add(t_ns, traj)
-        self._pending.clear()
+        self._early.clear()
 
     def sample(self, t_ns: int):
-        if self._pending:
-            self._resolve(t_ns)
+        if self._last_t is None:
+            for start, traj in self._early:
+                self._insert(t_ns if start is None else start, traj)
+            self._early.clear()
         self._last_t = t_ns
         if not self._segments:
             raise ReferenceError_('x_ref: no reference received yet')
@@ -214,7 +213,7 @@ class ReferenceManager:
 
     def bounds(self) -> np.ndarray:
         """Per-axis max |x_d| over every stored trajectory (zeros when there is none)."""
-        trajs = [t for _, t in self._segments] + self._pending
+        trajs = [t for _, t in self._segments] + [t for _, t in self._early]
         if not trajs:
             return np.zeros(3)
         return np.max([t.bounds() for t in trajs], axis=0)
