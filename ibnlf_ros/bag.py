@@ -105,6 +105,10 @@ class BagWriter:
                            'writable')
         try:
             self.path.mkdir()
+        except OSError as exc:
+            raise BagError(f'cannot record to {self.path}: cannot create the directory '
+                           f'({exc.strerror})') from None
+        try:
             self._file = open(self.mcap_path, 'wb')
             self._writer = Writer(self._file, use_chunking=False,
                                   compression=CompressionType.NONE)

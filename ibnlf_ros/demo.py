@@ -10,8 +10,8 @@ figure.png) and DIR/logs/ the nodes' output.
 from __future__ import annotations
 
 import argparse
+import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -50,6 +50,8 @@ class Launcher:
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env,
                              start_new_session=True)
         self.procs[name] = p
+        (self.logdir / 'pids.json').write_text(json.dumps(
+            {n: q.pid for n, q in self.procs.items()}) + '\n')
         return p
 
     def alive(self, name: str) -> bool:

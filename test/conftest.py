@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for p in (str(ROOT), str(ROOT / 'test')):
+    if p not in sys.path:
+        sys.path.insert(0, p)
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
@@ -23,3 +24,30 @@ def paper():
 def tuned():
     from ibnlf_ros.scenario import load_scenario
     return load_scenario('tuned')
+
+
+class RosHandle:
+    def __init__(self, context, node, executor, domain):
+        self.context, self.node, self.executor, self.domain = context, node, executor, domain
+
+
+@pytest.fixture
+def ros(tmp_path):
+    """An in-process rclpy context on its own domain, with a test node and an executor."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rosutil import new_domain
+
+    os.environ['ROS_LOG_DIR'] = str(tmp_path / 'roslog-test')
+    domain = new_domain()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('ibnlf_test', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        yield RosHandle(ctx, node, ex, domain)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)

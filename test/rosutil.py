@@ -1,0 +1,116 @@
+"""Helpers for tests that run real nodes over DDS on localhost.
+
+Every helper keeps DDS on loopback (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST), gives each
+test its own ROS_DOMAIN_ID and a temporary ROS_LOG_DIR, starts each process in its own
+process group and stops it with SIGINT to that group.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / 'install' / 'ibnlf_ros'
+LIB = INSTALL / 'lib' / 'ibnlf_ros'
+EXECUTABLES = ('controller', 'plant', 'reference', 'record', 'analyze', 'simulate', 'demo',
+               'montecarlo')
+_domains = itertools.count((os.getpid() * 7) % 90)
+
+
+def require_install() -> None:
+    missing = [e for e in EXECUTABLES if not (LIB / e).is_file()]
+    assert not missing, (f'{missing} not installed under {LIB}: build first '
+                         '(./run-tests does it, or colcon build)')
+
+
+def site_packages() -> Path:
+    v = f'python{sys.version_info.major}.{sys.version_info.minor}'
+    return INSTALL / 'lib' / v / 'site-packages'
+
+
+def new_domain() -> int:
+    return 100 + next(_domains) % 100
+
+
+def ros_env(tmp_path: Path, domain: int) -> dict:
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = str(domain)
+    env['ROS_LOG_DIR'] = str(tmp_path / 'roslog')
+    env['PYTHONPATH'] = os.pathsep.join([str(site_packages()), env.get('PYTHONPATH', '')])
+    prefix = [str(INSTALL), sys.prefix]
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(prefix + [env.get('AMENT_PREFIX_PATH', '')])
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Procs:
+    """Started processes; ``stop_all`` ends every one of them, by process group."""
+
+    def __init__(self, tmp_path: Path, domain: int) -> None:
+        self.tmp = tmp_path
+        self.env = ros_env(tmp_path, domain)
+        self.domain = domain
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, exe: str, *args: str, **kw) -> subprocess.Popen:
+        require_install()
+        log = open(self.tmp / f'{name}.log', 'w')
+        p = subprocess.Popen([str(LIB / exe), *args], stdout=log, stderr=subprocess.STDOUT,
+                             env=self.env, start_new_session=True, **kw)
+        self.procs[name] = p
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f'{name}.log').read_text()
+
+    def stop(self, name: str, timeout: float = 15.0) -> int:
+        p = self.procs[name]
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+        return p.returncode
+
+    def wait(self, name: str, timeout: float) -> int:
+        return self.procs[name].wait(timeout)
+
+    def stop_all(self) -> None:
+        for name in reversed(list(self.procs)):
+            self.stop(name)
+
+
+def plant_summary(log: str) -> dict:
+    lines = [ln for ln in log.splitlines() if ln.startswith('plant summary: ')]
+    assert lines, f'no summary in the plant log:\n{log[-2000:]}'
+    return json.loads(lines[-1][len('plant summary: '):])
+
+
+def spin_until(executor, pred, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < end, f'timed out after {timeout} s waiting for {what}'
+        executor.spin_once(timeout_sec=0.02)
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); read its state
+    try:
+        state = Path(f'/proc/{pid}/stat').read_text().split(')')[-1].split()[0]
+    except OSError:
+        return False
+    return state != 'Z'
