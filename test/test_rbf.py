@@ -62,3 +62,9 @@ def test_grid_spans_the_chosen_inputs():
 def test_bad_settings_name_the_field(kw, msg):
     with pytest.raises(ParameterError, match=msg):
         RBFParams(**kw)
+
+
+def test_params_compare_by_value_with_array_fields():
+    a = RBFParams(input_scale=np.ones(12))
+    assert a == RBFParams(input_scale=np.ones(12))
+    assert a != RBFParams(input_scale=np.full(12, 2.0))

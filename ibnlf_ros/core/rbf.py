@@ -31,7 +31,7 @@ LAYOUTS = ('literal', 'grid', 'halton', 'random')
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RBFParams:
     nodes: int = 512
     centers: str = 'literal'
@@ -71,6 +71,15 @@ class RBFParams:
                 raise ParameterError(f'nn.nodes must be a perfect power of len(grid_inputs)='
                                      f'{len(gi)} for a grid, got {self.nodes}')
         object.__setattr__(self, 'grid_inputs', gi)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, RBFParams):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, f), getattr(other, f))
+                   for f in ('nodes', 'centers', 'width', 'input_scale', 'range_low',
+                             'range_high', 'grid_inputs', 'seed'))
+
+    __hash__ = None
 
     def make_centers(self) -> np.ndarray:
         """Return the (nodes, 12) centre matrix of this layout."""

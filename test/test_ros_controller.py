@@ -1,0 +1,204 @@
+"""The controller node over DDS: one command per JointState, joints by name, live parameters,
+services, and what it does with bad input (SPEC sections 6 and 8)."""
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters, SetParametersAtomically
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import Procs, spin_until
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from ibnlf_ros.core.controller import IblfController
+from ibnlf_ros.core.kinematics import RRPKinematics
+from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time, trajectory_to_msg
+from ibnlf_ros.params import controller_params_from
+
+pytestmark = pytest.mark.ros
+KIN = RRPKinematics()
+Q0 = KIN.ik(np.array([0.21, 0.64, 0.84]))
+JOINTS = ['joint1', 'joint2', 'joint3']
+REF_QOS = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class Rig:
+    """The controller as a process, and a test node that plays the robot."""
+
+    def __init__(self, ros, tmp_path, *params):
+        self.ros = ros
+        self.procs = Procs(tmp_path, ros.domain)
+        args = ['--ros-args', '-p', 'effort_limit:=[1000.0, 1000.0, 1000.0]',
+                '-p', 'state_timeout:=5.0']
+        for p in params:
+            args += ['-p', p]
+        self.procs.start('controller', 'controller', *args)
+        n = ros.node
+        self.cmds, self.diags = [], []
+        self.state_pub = n.create_publisher(JointState, '/joint_states', 10)
+        self.ref_pub = n.create_publisher(MultiDOFJointTrajectory, '/ibnlf_controller/reference',
+                                          REF_QOS)
+        n.create_subscription(Float64MultiArray, '/effort_controller/commands',
+                              self.cmds.append, 100)
+        n.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 100)
+        self.set_atomic = n.create_client(SetParametersAtomically,
+                                          '/ibnlf_controller/set_parameters_atomically')
+        self.set_params = n.create_client(SetParameters, '/ibnlf_controller/set_parameters')
+        spin_until(ros.executor, lambda: self.set_atomic.service_is_ready() and
+                   self.state_pub.get_subscription_count() > 0 and
+                   self.ref_pub.get_subscription_count() > 0, 30, 'the controller')
+        self.t_ns = 0
+
+    def send_reference(self, x=(0.2, 0.9, 0.8)):
+        x = np.array([x])
+        self.ref_pub.publish(trajectory_to_msg(0, np.array([0.0]), x, 0 * x, 0 * x))
+        spin_until(self.ros.executor, lambda: any(
+            'reference accepted' in s.message for d in self.diags for s in d.status), 10,
+            'the reference to be accepted')
+
+    def state(self, q=Q0, dq=(0.0, 0.0, 0.0), names=JOINTS, dt_ns=1_000_000, **fields):
+        self.t_ns += dt_ns
+        m = JointState()
+        m.header.stamp = ns_to_time(self.t_ns)
+        m.name = list(names)
+        order = [JOINTS.index(n) if n in JOINTS else 0 for n in names]
+        m.position = fields.get('position', [float(q[i]) for i in order])
+        m.velocity = fields.get('velocity', [float(dq[i]) for i in order])
+        n0 = len(self.cmds)
+        self.state_pub.publish(m)
+        spin_until(self.ros.executor, lambda: len(self.cmds) > n0, 10, 'a command')
+        c = self.cmds[-1]
+        assert command_stamp(c) == self.t_ns
+        return np.array(c.data)
+
+    def call(self, client, request):
+        spin_until(self.ros.executor, client.service_is_ready, 10, 'service')
+        fut = client.call_async(request)
+        spin_until(self.ros.executor, fut.done, 10, 'service reply')
+        return fut.result()
+
+    def diag_messages(self, level=None):
+        return [s.message for d in self.diags for s in d.status
+                if s.name.startswith('ibnlf_controller') and (level is None or s.level == level)]
+
+
+@pytest.fixture
+def rig(ros, tmp_path):
+    r = Rig(ros, tmp_path)
+    yield r
+    r.procs.stop_all()
+
+
+def _dparam(name, values):
+    return Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                                                     double_array_value=list(values)))
+
+
+def test_one_command_per_state_in_joint_order_matched_by_name(rig):
+    rig.send_reference()
+    tau = rig.state(dq=(0.1, -0.2, 0.05))
+    # the same law, offline, on the same sample
+    core = IblfController(controller_params_from({'effort_limit': [1000.0] * 3}))
+    ref, _ = core.step(Q0, [0.1, -0.2, 0.05], [0.2, 0.9, 0.8], [0] * 3, [0] * 3, 0.0)
+    assert tau.shape == (3,) and np.allclose(tau, ref, rtol=1e-9)
+    # shuffled names, with an extra joint: mapped by name, same command order
+    tau2 = rig.state(dq=(0.1, -0.2, 0.05), names=['joint3', 'gripper', 'joint1', 'joint2'],
+                     position=[Q0[2], 9.0, Q0[0], Q0[1]], velocity=[0.05, 0.0, 0.1, -0.2])
+    ref2, _ = core.step(Q0, [0.1, -0.2, 0.05], [0.2, 0.9, 0.8], [0] * 3, [0] * 3, 0.001)
+    assert np.allclose(tau2, ref2, rtol=1e-9)
+    n = len(rig.cmds)
+    for _ in range(5):
+        rig.state()
+    assert len(rig.cmds) == n + 5
+
+
+def freeze(rig, on=True):
+    client = rig.ros.node.create_client(SetBool, '/ibnlf_controller/freeze_adaptation')
+    assert rig.call(client, SetBool.Request(data=on)).success
+
+
+def test_live_atomic_gain_change_changes_the_next_command(rig):
+    rig.send_reference()
+    freeze(rig)                    # so that only the gains can change the command
+    before = rig.state(dq=(0.3, 0.2, 0.1))
+    assert np.allclose(rig.state(dq=(0.3, 0.2, 0.1)), before, rtol=1e-12)
+    res = rig.call(rig.set_atomic, SetParametersAtomically.Request(parameters=[
+        _dparam('kw', [300.0, 30.0, 30.0]), _dparam('kz', [6.0, 6.0, 6.0])]))
+    assert res.result.successful, res.result.reason
+    after = rig.state(dq=(0.3, 0.2, 0.1))
+    assert np.max(np.abs(after - before)) > 1.0
+
+
+@pytest.mark.parametrize('params,reason', [
+    ([_dparam('kz', [5.0, -1.0, 5.0])], 'kz: expected every value > 0'),
+    ([_dparam('kw', [1.0, 2.0])], 'kw: expected length 3, got length 2'),
+    ([_dparam('gamma', [1.0, float('nan'), 1.0])], 'gamma: expected finite numbers'),
+    ([_dparam('kc', [0.1, 1.3, 1.3])], 'kc: [0.1, 1.3, 1.3] is violated by the current state'),
+    ([_dparam('kc', [0.25, 0.85, 1.3])], 'violated by the active reference'),
+    ([_dparam('kw', [1.0, 1.0, 1.0]), _dparam('delta', [0.0, 0.1, 0.1])],
+     'delta: expected every value > 0'),
+])
+def test_invalid_sets_are_rejected_whole_with_the_reason(rig, params, reason):
+    rig.send_reference()
+    rig.state()
+    freeze(rig)
+    before = rig.state(dq=(0.3, 0.2, 0.1))
+    res = rig.call(rig.set_atomic, SetParametersAtomically.Request(parameters=params))
+    assert not res.result.successful
+    assert reason in res.result.reason
+    # the old values stay in effect (the first parameter of a bad pair did not land either)
+    after = rig.state(dq=(0.3, 0.2, 0.1))
+    assert np.allclose(after, before, rtol=1e-12)
+
+
+def test_read_only_parameter_is_refused(rig):
+    res = rig.call(rig.set_params, SetParameters.Request(parameters=[Parameter(
+        name='nn.nodes', value=ParameterValue(type=ParameterType.PARAMETER_INTEGER,
+                                              integer_value=8))]))
+    assert not res.results[0].successful
+    assert 'read-only' in res.results[0].reason
+
+
+def test_reset_and_freeze_services(rig):
+    rig.send_reference()
+    for _ in range(20):
+        rig.state(dq=(0.3, 0.2, 0.1))
+    reset = rig.ros.node.create_client(Trigger, '/ibnlf_controller/reset_adaptation')
+    freeze(rig)
+    a = rig.state(dq=(0.3, 0.2, 0.1))
+    b = rig.state(dq=(0.3, 0.2, 0.1))
+    assert np.allclose(a, b, rtol=1e-12)        # frozen: same sample, same command
+    freeze(rig, False)
+    c = rig.state(dq=(0.3, 0.2, 0.1))
+    d = rig.state(dq=(0.3, 0.2, 0.1))
+    assert not np.allclose(c, d, rtol=1e-12)    # learning again
+    r = rig.call(reset, Trigger.Request())
+    assert r.success and 'reset' in r.message
+    e = rig.state(dq=(0.3, 0.2, 0.1))
+    fresh = IblfController(controller_params_from({'effort_limit': [1000.0] * 3}))
+    ref, _ = fresh.step(Q0, [0.3, 0.2, 0.1], [0.2, 0.9, 0.8], [0] * 3, [0] * 3, 0.0)
+    assert np.allclose(e, ref, rtol=1e-9)
+
+
+def test_bad_joint_states_get_the_fault_action_and_the_node_recovers(rig):
+    rig.send_reference()
+    good = rig.state()
+    cases = [dict(names=['joint1', 'joint2']),                               # missing joint
+             dict(position=[0.0, 1.0]),                                     # wrong length
+             dict(position=[float('nan'), 1.0, 1.0]),                       # NaN
+             dict(velocity=[0.0, float('inf'), 0.0])]                       # inf
+    for case in cases:
+        tau = rig.state(**case)
+        assert np.all(tau == 0.0), case                                     # zero effort
+    spin_until(rig.ros.executor, lambda: any(
+        'bad JointState skipped' in m for m in rig.diag_messages(DiagnosticStatus.ERROR)),
+        5, 'an ERROR diagnostic naming the bad JointState')
+    errors = ' '.join(rig.diag_messages(DiagnosticStatus.ERROR))
+    assert 'JointState lacks joints' in errors or 'not finite' in errors or 'lengths' in errors
+    assert np.all(np.isfinite(rig.state()))
+    back = rig.state()
+    assert np.all(np.isfinite(back)) and np.any(back != 0.0) and good.shape == back.shape
