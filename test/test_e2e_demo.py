@@ -1,0 +1,144 @@
+"""End to end: the paper scenario through separate processes (plant in lockstep, reference,
+controller, recorder), recorded to MCAP, read back independently, analysed, and compared
+with the offline simulation of the same scenario."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from rosutil import LIB, Procs, new_domain, pid_alive, require_install
+
+from ibnlf_ros.analyze import load_run
+from ibnlf_ros.core.metrics import METRIC_KEYS
+from ibnlf_ros.scenario import load_scenario
+from sim_plant.simulate import metrics_of, simulate
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+REFERENCE_BAGS = Path(__file__).resolve().parents[2] / 'shared' / 'reference-bags'
+NS = '/ibnlf_controller'
+
+
+@pytest.fixture(scope='module')
+def demo(tmp_path_factory):
+    require_install()
+    tmp = tmp_path_factory.mktemp('demo')
+    env = Procs(tmp, new_domain()).env
+    out = tmp / 'paper'
+    r = subprocess.run([str(LIB / 'demo'), '--scenario', 'paper', '--out', str(out)], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return {'out': out, 'stdout': r.stdout, 'stderr': r.stderr}
+
+
+@pytest.fixture(scope='module')
+def offline():
+    sc = load_scenario('paper')
+    run = simulate(sc)
+    return sc, run
+
+
+def test_demo_ends_in_a_bag_and_a_report(demo):
+    out = demo['out']
+    assert (out / 'bag' / 'metadata.yaml').is_file()
+    assert (out / 'bag' / 'bag_0.mcap').is_file()
+    m = json.loads((out / 'metrics.json').read_text())
+    assert all(k in m for k in METRIC_KEYS)
+    assert (out / 'figure.png').read_bytes()[:4] == b'\x89PNG'
+    assert 'demo: bag' in demo['stdout'] and 'real-time factor' in demo['stdout']
+    assert 'sim time' in demo['stderr']          # progress in sim time
+
+
+def test_no_process_is_left_behind(demo):
+    pids = json.loads((demo['out'] / 'logs' / 'pids.json').read_text())
+    assert set(pids) == {'record', 'reference', 'controller', 'plant'}
+    assert not [n for n, pid in pids.items() if pid_alive(pid)]
+
+
+def test_lockstep_run_reproduces_the_offline_simulation(demo, offline):
+    sc, sim = offline
+    run = load_run(demo['out'] / 'bag')
+    assert run['t'].size == sim['t'].size == 10001
+    assert np.allclose(run['t'], sim['t'], atol=1e-12)
+    assert np.max(np.abs(run['x'] - sim['x'])) <= 1e-6
+    assert np.max(np.abs(run['tau'] - sim['tau'])) <= 1e-6 * np.max(np.abs(sim['tau']))
+
+
+def test_metrics_from_the_bag_equal_the_offline_metrics(demo, offline):
+    sc, sim = offline
+    bag = json.loads((demo['out'] / 'metrics.json').read_text())
+    ref = metrics_of(sc, sim)
+    for key in ('rms_z', 'max_abs_z', 'max_abs_x_over_kc', 'min_barrier_margin', 'peak_tau',
+                'rms_tau', 'final_weight_norms'):
+        assert np.allclose(bag[key], ref[key], rtol=0, atol=1e-6), key
+    assert bag['violations'] == ref['violations'] == 0
+    assert bag['window'] == pytest.approx(ref['window'])
+    for a, b in zip(bag['settling_time'], ref['settling_time']):
+        assert (a is None and b is None) or a == pytest.approx(b, abs=1e-9)
+
+
+def test_two_independent_readers_agree_with_what_was_published(demo):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    bag = demo['out'] / 'bag'
+    states = 10001                       # one state per ms from 0 to 10 s, one answer each
+    expected = {'/joint_states': states, '/effort_controller/commands': states,
+                **{f'{NS}/{t}': states for t in ('task_position', 'task_reference',
+                                                 'tracking_error', 'velocity_error',
+                                                 'task_force', 'weight_norms', 'robust_gains',
+                                                 'barrier_margin')}}
+    with AnyReader([bag]) as r:
+        counts = {c.topic: 0 for c in r.connections}
+        for c, _, raw in r.messages():
+            counts[c.topic] += 1
+        conn = next(c for c in r.connections if c.topic == '/joint_states')
+        last = None
+        for c, _, raw in r.messages(connections=[conn]):
+            last = r.deserialize(raw, c.msgtype)
+        assert list(last.name) == ['joint1', 'joint2', 'joint3'] and len(last.effort) == 3
+    for topic, n in expected.items():
+        assert counts.get(topic) == n, (topic, counts.get(topic))
+    # declared parameters go out before discovery matches the recorder (volatile QoS), so the
+    # channel is what must be there; changes during a run are counted in test_ros_recorder
+    assert '/parameter_events' in counts and counts.get('/rosout', 0) >= 1
+    assert counts.get('/diagnostics', 0) >= 1 and counts.get(f'{NS}/reference', 0) >= 5
+    mc = {}
+    with open(bag / 'bag_0.mcap', 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        assert {s.encoding for s in summary.schemas.values()} == {'ros2msg'}
+        assert {c.message_encoding for c in summary.channels.values()} == {'cdr'}
+        for c in summary.channels.values():
+            assert 'offered_qos_profiles' in c.metadata and 'topic_type_hash' in c.metadata
+        js = next(s for s in summary.schemas.values() if s.name == 'sensor_msgs/msg/JointState')
+        assert b'MSG: std_msgs/Header' in js.data            # full definition with deps
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            mc[channel.topic] = mc.get(channel.topic, 0) + 1
+            if channel.topic == f'{NS}/task_position':
+                x = decoded.vector
+    assert mc == {t: n for t, n in counts.items() if n}
+    assert abs(x.x) < 0.25
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['message_count'] == sum(counts.values())
+    per_topic = {t['topic_metadata']['name']: t['message_count']
+                 for t in meta['topics_with_message_count']}
+    assert per_topic == counts
+
+
+def test_metadata_has_the_keys_rosbag2_reads(demo):
+    ours = yaml.safe_load((demo['out'] / 'bag' / 'metadata.yaml').read_text())
+    theirs = yaml.safe_load((REFERENCE_BAGS / 'rosbag2-jazzy' / 'metadata.yaml').read_text())
+    a, b = ours['rosbag2_bagfile_information'], theirs['rosbag2_bagfile_information']
+    assert set(a) == set(b)
+    assert set(a['topics_with_message_count'][0]['topic_metadata']) == \
+        set(b['topics_with_message_count'][0]['topic_metadata'])
+    assert set(a['files'][0]) == set(b['files'][0])
+    assert a['storage_identifier'] == 'mcap' and a['version'] == b['version']
+    qos = yaml.safe_load(a['topics_with_message_count'][0]['topic_metadata']
+                         ['offered_qos_profiles'])
+    assert isinstance(qos, list) and 'reliability' in qos[0] and 'durability' in qos[0]
