@@ -139,8 +139,14 @@ def load_run(path) -> dict:
     run = {'t_ns': common, 't': (common - common[0]) * 1e-9, 'x': x, 'x_ref': x_ref,
            'z': x - x_ref, 'tau': tau, 'weight_norms': wn, 'kc': np.array(kc),
            'events': events, 'messages': n_msgs, 'recovered': rb.recovered,
-           'label': Path(path).name or str(path), 'source': str(path)}
+           'label': _label(Path(path)), 'source': str(path)}
     return run
+
+
+def _label(path: Path) -> str:
+    """A run's name: the bag directory, or the run directory holding a bag/ (as demo writes)."""
+    name = path.stem if path.suffix == '.mcap' else path.name
+    return path.parent.name if name == 'bag' and path.parent.name else (name or str(path))
 
 
 def _initial_kc(events, diag_kc, x, margin):

@@ -107,20 +107,28 @@ REFERENCE_SCHEMA = (
        's', min=0.0, min_exclusive=True, read_only=True),
     _P('lookahead', 'double', 1.0, 'A segment is sent this long before the previous one ends',
        's', min=0.0, read_only=True),
-    _P('duration', 'double', 0.0, 'Length of the trajectory (the scenario duration); 0 means endless', 's', min=0.0,
+    _P('duration', 'double', 0.0,
+       'Length of the trajectory (the scenario duration); 0 means endless', 's', min=0.0,
        read_only=True),
 )
 
 
+def schemas() -> dict:
+    """Every node's schema, by node name (the plant's lives in sim_plant)."""
+    from sim_plant.params import PLANT_NODE, PLANT_SCHEMA
+    return {CONTROLLER_NODE: CONTROLLER_SCHEMA, PLANT_NODE: PLANT_SCHEMA,
+            REFERENCE_NODE: REFERENCE_SCHEMA}
+
+
 def main(argv=None) -> int:
+    """``python -m ibnlf_ros.params [--markdown] [NODE]``: defaults YAML or README table."""
     argv = sys.argv[1:] if argv is None else argv
-    if '--markdown' in argv:
-        sys.stdout.write(to_markdown(CONTROLLER_SCHEMA))
-    else:
-        sys.stdout.write(to_yaml(CONTROLLER_SCHEMA, CONTROLLER_NODE))
+    names = [a for a in argv if not a.startswith('--')] or [CONTROLLER_NODE]
+    for name in names:
+        schema = schemas()[name]
+        sys.stdout.write(to_markdown(schema) if '--markdown' in argv else to_yaml(schema, name))
     return 0
 
 
 if __name__ == '__main__':
     sys.exit(main())
-

@@ -22,8 +22,8 @@ import yaml
 from .core.controller import ControllerParams
 from .core.errors import ScenarioError
 from .core.reference import check_inside, make_reference
-from .params import CONTROLLER_NODE, CONTROLLER_SCHEMA, REFERENCE_SCHEMA, controller_params_from
 from .core.schema import merge
+from .params import CONTROLLER_NODE, CONTROLLER_SCHEMA, REFERENCE_SCHEMA, controller_params_from
 
 __all__ = ['Scenario', 'load_scenario', 'resolve_scenario', 'scenario_dir', 'flatten']
 
@@ -93,7 +93,7 @@ class Scenario:
     def make_reference(self):
         return make_reference(self.reference)
 
-    def with_duration(self, duration: float) -> 'Scenario':
+    def with_duration(self, duration: float) -> Scenario:
         if not (duration > 0.0):
             raise ScenarioError(f'duration must be > 0 s, got {duration!r}')
         return Scenario(self.name, self.path, float(duration), self.controller, self.plant,
@@ -107,7 +107,8 @@ def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
     except yaml.YAMLError as exc:
         raise ScenarioError(f'{path}: not valid YAML: {exc}') from exc
     if not isinstance(doc, Mapping):
-        raise ScenarioError(f'{path}: expected a mapping of node sections, got {type(doc).__name__}')
+        raise ScenarioError(f'{path}: expected a mapping of node sections, got '
+                            f'{type(doc).__name__}')
     common = _section(doc, '/**', path)
     name = str(common.get('scenario', path.stem))
     dur = common.get('duration', None) if duration is None else duration

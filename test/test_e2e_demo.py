@@ -93,7 +93,7 @@ def test_two_independent_readers_agree_with_what_was_published(demo):
                                                  'barrier_margin')}}
     with AnyReader([bag]) as r:
         counts = {c.topic: 0 for c in r.connections}
-        for c, _, raw in r.messages():
+        for c, _, _raw in r.messages():
             counts[c.topic] += 1
         conn = next(c for c in r.connections if c.topic == '/joint_states')
         last = None

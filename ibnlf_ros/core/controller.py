@@ -180,7 +180,7 @@ class IblfController:
         tanh_w = np.tanh(omega / p.delta)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
         tau_x = -p.kw * omega - phi + (st.W @ S[:, :, None])[:, :, 0] - st.p_hat * tanh_w
-        tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                                   # (19) J^T tau_x
+        tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                     # (19) tau = J^T tau_x
 
         if any_violation:
             # Outside the barrier the iBLF is undefined: push back inside along -sign(x_i)

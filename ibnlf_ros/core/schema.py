@@ -60,11 +60,13 @@ class ParamSpec:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     return f'{n}: expected a number, got {v!r}'
                 if not math.isfinite(v):
-                    return f'{n}: expected finite numbers, got {list(items) if self.is_array else v}'
+                    seen = list(items) if self.is_array else v
+                    return f'{n}: expected finite numbers, got {seen}'
             if base == 'string' and not isinstance(v, str):
                 return f'{n}: expected a string, got {v!r}'
             if base in ('int', 'double'):
-                if self.min is not None and (v < self.min or (self.min_exclusive and v == self.min)):
+                low = self.min
+                if low is not None and (v < low or (self.min_exclusive and v == low)):
                     op = '>' if self.min_exclusive else '>='
                     return f'{n}: expected every value {op} {self.min:g}, got {value!r}'
                 if self.max is not None and v > self.max:
@@ -132,7 +134,7 @@ def _yaml_value(v) -> str:
 def to_yaml(schema: Sequence[ParamSpec], node_name: str) -> str:
     """A ROS parameters file with every default, keyed by node name, comments from the schema."""
     lines = [f'# Defaults of node {node_name}, generated from its schema. Do not edit by hand:',
-             '# regenerate with `python -m ibnlf_ros.params --yaml`.',
+             f'# regenerate: python -m ibnlf_ros.params {node_name} > config/{node_name}.yaml',
              f'{node_name}:', '  ros__parameters:']
     tree: dict = {}
     for s in schema:

@@ -1,0 +1,55 @@
+# Defaults of node ibnlf_controller, generated from its schema. Do not edit by hand:
+# regenerate: python -m ibnlf_ros.params ibnlf_controller > config/ibnlf_controller.yaml
+ibnlf_controller:
+  ros__parameters:
+    # Constraint half-widths per task axis: |x_i| < kc_i [m]
+    kc: [0.25, 1.3, 1.3]
+    # Gain kappa_z of the virtual control (13), per axis [1/s]
+    kz: [5.0, 5.0, 5.0]
+    # Diagonal of K_omega in (20), per axis [N s/m]
+    kw: [100.0, 10.0, 10.0]
+    # NN adaptation gain Gamma_i of (22)
+    gamma: [100.0, 100.0, 100.0]
+    # NN weight leakage sigma_i of (22)
+    sigma: [1.0, 1.0, 1.0]
+    # Leakage sigma_p,i of the robust gain (23)
+    sigma_p: [0.1, 0.1, 0.1]
+    # Width delta_i of tanh(omega/delta) in (20) [m/s]
+    delta: [0.1, 0.1, 0.1]
+    # Per-joint saturation of the published effort, in the joints order [N m, N m, N]
+    effort_limit: [100.0, 100.0, 100.0]
+    # Initial robust gains p_hat(0), used at reset
+    p_hat_initial: [0.1, 0.1, 0.1]
+    # Initial value of every NN weight, used at reset
+    weight_initial: 0.0
+    # A longer gap between states is capped to this in the adaptation step [s]
+    max_adaptation_dt: 0.01
+    nn:
+      # Number of RBF nodes l (read-only)
+      nodes: 512
+      # RBF centre layout (read-only)
+      centers: 'literal'
+      # RBF width eta^2 (read-only)
+      width: 25.0
+      # Per-input divisor weights of Z = [x, dx, alpha, dalpha]; 0 ignores an input (read-only)
+      input_scale: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+      # Lower corner of the centre box (grid, halton, random) (read-only)
+      range_low: [-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0]
+      # Upper corner of the centre box (grid, halton, random) (read-only)
+      range_high: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+      # Inputs spanned by the grid layout (0..11) (read-only)
+      grid_inputs: [0, 1, 2]
+      # Seed of the random and halton layouts (read-only)
+      seed: 0
+    # Joint names (q1, q2, q3), matched by name in /joint_states; the order of the command (read-only)
+    joints: ['joint1', 'joint2', 'joint3']
+    # Kinematic model (read-only)
+    robot: 'rrp'
+    # No JointState for this long is a fault (stale state) [s]
+    state_timeout: 0.1
+    # Publish the state topics every N-th sample
+    state_decimation: 1
+    # On a fault: zero effort, or hold the last valid command; adaptation is frozen either way
+    fault_action: 'zero_effort'
+    # Period of /diagnostics [s] (read-only)
+    diagnostics_period: 1.0
