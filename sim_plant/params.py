@@ -68,6 +68,12 @@ PLANT_SCHEMA = (
        read_only=True, length=3),
     _P('duration', 'double', 0.0, 'Stop after this much sim time; 0 runs forever', 's',
        min=0.0, read_only=True),
+    _P('inject_drop_state_every', 'int', 0, 'Fault injection: every N-th state is not '
+       'published (the arm moves on with the command held); 0: off', min=0, read_only=True),
+    _P('inject_drop_command_every', 'int', 0, 'Fault injection: every N-th command is lost (the '
+       'previous one stays held); 0: off', min=0, read_only=True),
+    _P('inject_state_delay', 'double', 0.0, 'Fault injection (lockstep): wall time to hold back '
+       'every state before publishing it', 's', min=0.0, read_only=True),
     _P('wait_for_subscribers', 'int', 1, 'Subscribers of /joint_states to wait for before the '
        'first state', min=0, read_only=True),
     _P('start_delay', 'double', 0.0, 'Wall time to wait after the subscribers appeared (lets a '
@@ -100,6 +106,9 @@ class PlantConfig:
         self.mode = v['mode']
         self.command_timeout = float(v['command_timeout'])
         self.duration = float(v['duration'])
+        self.drop_state_every = int(v['inject_drop_state_every'])
+        self.drop_command_every = int(v['inject_drop_command_every'])
+        self.state_delay = float(v['inject_state_delay'])
 
     def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
         """(q0, qd0); a task-space initial state goes through IK and J^{-1} (solve)."""

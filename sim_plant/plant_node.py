@@ -65,7 +65,9 @@ class PlantNode(Node):
         self.create_subscription(Float64MultiArray, '/effort_controller/commands',
                                  self._on_command, 10)
         self.stats = dict(steps=0, bad_commands=0, stale_answers=0, missing=0, late=0,
-                          timeouts=0, resent_states=0)
+                          timeouts=0, resent_states=0, dropped_states=0, dropped_commands=0)
+        self._held = np.zeros(3)                 # the command in effect (lockstep)
+        self._commands_seen = 0
         self._periods: list[float] = []
         self._latest: np.ndarray | None = None      # latest valid command (realtime)
         self._fresh = False
@@ -127,6 +129,12 @@ class PlantNode(Node):
         if answered is not None and answered != self.arm.stamp_ns:
             self.stats['stale_answers'] += 1      # the answer to an older state
             return
+        self._commands_seen += 1
+        n = self.cfg.drop_command_every
+        if n and self._commands_seen % n == 0:
+            self.stats['dropped_commands'] += 1   # injected: lost, the previous one stays held
+            tau = self._held
+        self._held = tau
         self._waiting_since = None
         if self._at_end():
             self._finish()
@@ -184,6 +192,18 @@ class PlantNode(Node):
         self.clock_pub.publish(Clock(clock=ns_to_time(self.arm.stamp_ns)))
 
     def _publish_state(self) -> None:
+        n = self.cfg.drop_state_every
+        if self.cfg.mode == 'lockstep':
+            # injected faults: a lost state (the arm moves on with the command held), a delay
+            while n and self.arm.step_index > 0 and self.arm.step_index % n == 0 \
+                    and not self._at_end():
+                self.stats['dropped_states'] += 1
+                self._advance(self._held)
+            if self.cfg.state_delay > 0.0:
+                time.sleep(self.cfg.state_delay)
+        elif n and self.arm.step_index > 0 and self.arm.step_index % n == 0:
+            self.stats['dropped_states'] += 1
+            return
         q, dq = self.arm.measure()
         stamp = ns_to_time(self.arm.stamp_ns)
         self._publish_clock()

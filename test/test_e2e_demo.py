@@ -17,7 +17,8 @@ from ibnlf_ros.scenario import load_scenario
 from sim_plant.simulate import metrics_of, simulate
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
-REFERENCE_BAGS = Path(__file__).resolve().parents[2] / 'shared' / 'reference-bags'
+# copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
+REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
 NS = '/ibnlf_controller'
 
 

@@ -70,10 +70,12 @@ class Rig:
         m.velocity = fields.get('velocity', [float(dq[i]) for i in order])
         n0 = len(self.cmds)
         self.state_pub.publish(m)
-        spin_until(self.ros.executor, lambda: len(self.cmds) > n0, 10, 'a command')
-        c = self.cmds[-1]
-        assert command_stamp(c) == self.t_ns
-        return np.array(c.data)
+        t = self.t_ns
+        mine = lambda: [c for c in self.cmds[n0:] if command_stamp(c) == t]  # noqa: E731
+        spin_until(self.ros.executor, lambda: len(mine()) > 0, 10, 'the answering command')
+        answers = mine()
+        assert len(answers) == 1, 'exactly one command per state'
+        return np.array(answers[0].data)
 
     def call(self, client, request):
         spin_until(self.ros.executor, client.service_is_ready, 10, 'service')

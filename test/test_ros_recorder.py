@@ -18,7 +18,8 @@ from rosutil import LIB, Procs, plant_summary, spin_until
 from std_msgs.msg import Float64MultiArray
 
 pytestmark = pytest.mark.ros
-REFERENCE_BAGS = Path(__file__).resolve().parents[2] / 'shared' / 'reference-bags'
+# copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
+REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
 PAPER = str(Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / 'paper.yaml')
 
 
