@@ -115,7 +115,7 @@ def test_outside_the_barrier_a_bounded_push_back_at_the_effort_limit(x_out):
     violated = np.abs(x) >= c.params.kc
     f_task = np.linalg.solve(J.T, tau)            # the task force that tau realises
     assert np.all(np.sign(f_task[violated]) == -np.sign(x[violated]))
-    assert np.all(c.state.dW == 0.0)              # no adaptation outside the barrier
+    assert np.all(c.state.pending_dW() == 0.0)    # no adaptation outside the barrier
 
 
 def test_saturation_clips_and_stops_the_adaptation_winding_up():

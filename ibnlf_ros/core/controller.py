@@ -66,7 +66,12 @@ class ControllerParams:
 
 
 class AdaptiveState:
-    """Mutable adaptive state: W (N, 3, l), p_hat (N, 3) and the pending derivatives."""
+    """Mutable adaptive state: W (N, 3, l), p_hat (N, 3) and what the pending Euler step needs.
+
+    The derivative of (22) at the previous sample is kept in factored form, S (N, l) and
+    omega (N, 3) with a per-robot ``active`` flag: W_dot = -Gamma (omega S^T + sigma W), where
+    W is still the previous sample's W when the step is taken.
+    """
 
     def __init__(self, params: ControllerParams, batch: int) -> None:
         self.params = params
@@ -77,8 +82,17 @@ class AdaptiveState:
         p, n, l_ = self.params, self.batch, self.params.nn.nodes
         self.W = np.full((n, 3, l_), float(p.weight_initial))
         self.p_hat = np.tile(p.p_hat_initial, (n, 1))
-        self.dW = np.zeros_like(self.W)        # derivative from the previous sample
-        self.dp = np.zeros_like(self.p_hat)
+        self.S = np.zeros((n, l_))              # S(Z) at the previous sample
+        self.omega = np.zeros((n, 3))           # omega at the previous sample
+        self.dp = np.zeros_like(self.p_hat)     # p_hat_dot at the previous sample (23)
+        self.active = np.zeros(n, dtype=bool)   # adapt at the next step?
+
+    def pending_dW(self) -> np.ndarray:
+        """W_dot of (22) that the next step will integrate (zero where inactive)."""
+        p = self.params
+        dW = -p.gamma[:, None] * (self.omega[:, :, None] * self.S[:, None, :]
+                                  + p.sigma[:, None] * self.W)
+        return np.where(self.active[:, None, None], dW, 0.0)
 
 
 @dataclass(frozen=True)
@@ -115,6 +129,11 @@ class IblfController:
     def _set(self, params: ControllerParams) -> None:
         self.params = params
         self.rbf = RBFNetwork(params.nn)
+        self._lists(params)
+
+    def _lists(self, params: ControllerParams) -> None:
+        self._kc_list = params.kc.tolist()
+        self._kz_list = params.kz.tolist()
 
     def set_params(self, params: ControllerParams) -> None:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
@@ -124,14 +143,14 @@ class IblfController:
         else:
             self.params = params
             self.state.params = params
+            self._lists(params)
 
     def reset_adaptation(self) -> None:
         self.state.reset()
 
     def discard_pending(self) -> None:
         """Drop the pending adaptation step (a fault: nothing integrates across it)."""
-        self.state.dW[...] = 0.0
-        self.state.dp[...] = 0.0
+        self.state.active[...] = False
 
     def step(self, q, dq, x_ref, dx_ref, ddx_ref, dt: float):
         """One control sample. Returns (tau, StepDiagnostics); tau has q's shape.
@@ -159,9 +178,13 @@ class IblfController:
         h = min(dt, p.max_adaptation_dt) if dt > 0.0 else 0.0
         if self.frozen:
             h = 0.0
-        if h > 0.0:
-            st.W += h * st.dW
-            st.p_hat += h * st.dp
+        if h > 0.0 and st.active.any():
+            # (22) W += h W_dot = W (1 - h Gamma sigma) - h Gamma omega S^T, in place
+            a = st.active[:, None]
+            hg = np.where(a, h * p.gamma, 0.0)                                    # (N, 3)
+            st.W *= (1.0 - hg * p.sigma)[:, :, None]
+            st.W -= (hg * st.omega)[:, :, None] * st.S[:, None, :]
+            st.p_hat += np.where(a, h * st.dp, 0.0)                               # (23)
             np.maximum(st.p_hat, 0.0, out=st.p_hat)     # p_hat estimates a bound: keep >= 0
 
         x, J = self.kinematics.fk_jacobian(q)
@@ -173,7 +196,14 @@ class IblfController:
         xs = np.where(violated_axes, 0.0, x) if any_violation else x   # keep the law finite
 
         z = x - xd                                                                   # (4)
-        alpha, dalpha, phi = iblf.axis_terms(xs, dx, xd, dxd, ddxd, kc, p.kz)        # (13), (18)
+        if self.batch == 1:
+            # one robot: the same expressions on floats, axis by axis (several times faster)
+            cols = [iblf.axis_terms(*v, ops=iblf.SCALAR) for v in zip(
+                xs[0].tolist(), dx[0].tolist(), xd[0].tolist(), dxd[0].tolist(),
+                ddxd[0].tolist(), self._kc_list, self._kz_list)]
+            alpha, dalpha, phi = np.array(cols).T[:, None, :]                        # (13), (18)
+        else:
+            alpha, dalpha, phi = iblf.axis_terms(xs, dx, xd, dxd, ddxd, kc, p.kz)    # (13), (18)
         omega = dx - alpha                                                           # (5)
         Z = np.concatenate([x, dx, alpha, dalpha], axis=-1)
         S = self.rbf(Z)                                                              # (N, l)
@@ -193,25 +223,20 @@ class IblfController:
             tau_raw = np.where(v, tp, tau_raw)
             tau_x = np.where(v, push, tau_x)
 
-        tau = np.clip(tau_raw, -p.effort_limit, p.effort_limit)
+        lim = p.effort_limit
+        tau = np.minimum(np.maximum(tau_raw, -lim), lim)
         saturated = (np.abs(tau_raw) > p.effort_limit).any(axis=-1)
 
         # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or frozen
         active = ~(saturated | violation)
         if self.frozen:
             active[:] = False
-        dW = -p.gamma[:, None] * (S[:, None, :] * omega[:, :, None] + p.sigma[:, None] * st.W)
-        dp = omega * tanh_w - p.sigma_p * st.p_hat
-        if active.all():
-            st.dW, st.dp = dW, dp                                                    # (22), (23)
-        else:
-            a = active[:, None]
-            st.dW = np.where(a[:, :, None], dW, 0.0)
-            st.dp = np.where(a, dp, 0.0)
+        st.S, st.omega, st.active = S, omega, active                              # for (22)
+        st.dp = omega * tanh_w - p.sigma_p * st.p_hat                              # (23)
 
         diag = StepDiagnostics(
             x=x, dx=dx, z=z, omega=omega, alpha=alpha, dalpha=dalpha, tau_x=tau_x,
-            tau_unsaturated=tau_raw, weight_norms=np.linalg.norm(st.W, axis=-1),
+            tau_unsaturated=tau_raw, weight_norms=np.sqrt(np.einsum('nil,nil->ni', st.W, st.W)),
             p_hat=st.p_hat.copy(), barrier_margin=margin, saturated=saturated,
             violation=violation, adapted_dt=np.full(self.batch, h if not self.frozen else 0.0),
             dt_capped=dt > p.max_adaptation_dt)
@@ -221,11 +246,16 @@ class IblfController:
 
     def _inputs(self, *values):
         """Stack (q, dq, x_ref, dx_ref, ddx_ref) to (5, N, 3), checking shape and finiteness."""
-        try:
-            arr = np.array(np.broadcast_arrays(*values), dtype=float)
-        except ValueError:
-            arr = None
         n = self.batch
+        try:
+            arr = np.array(values, dtype=float)              # the common case: five (3,)
+            if arr.shape != (5, 3):
+                arr = np.array(np.broadcast_arrays(*values), dtype=float)
+        except ValueError:
+            try:
+                arr = np.array(np.broadcast_arrays(*values), dtype=float)
+            except ValueError:
+                arr = None
         if arr is None or arr.shape[-1] != 3 or arr.ndim not in (2, 3) or \
                 (arr.ndim == 3 and arr.shape[1] not in (1, n)):
             shapes = [np.shape(v) for v in values]

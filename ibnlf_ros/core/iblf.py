@@ -30,7 +30,41 @@ computed with kc - |u| formed exactly, so that accuracy holds up to the barrier.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+
+class _NumpyOps:
+    """Elementwise operations on arrays (batches, vectors)."""
+    abs = staticmethod(np.abs)
+    sign = staticmethod(np.sign)
+    log1p = staticmethod(np.log1p)
+    atanh = staticmethod(np.arctanh)
+    where = staticmethod(np.where)
+
+
+class _ScalarOps:
+    """The same operations on Python floats: the fast path of one axis of one robot.
+
+    Both branches of every ``where`` are evaluated, as with numpy, so each discarded branch
+    is kept finite by construction (see ``_T`` and ``_pieces``).
+    """
+    abs = staticmethod(abs)
+    log1p = staticmethod(math.log1p)
+    atanh = staticmethod(math.atanh)
+
+    @staticmethod
+    def sign(v):
+        return math.copysign(1.0, v) if v else 0.0
+
+    @staticmethod
+    def where(c, a, b):
+        return a if c else b
+
+
+NP = _NumpyOps()
+SCALAR = _ScalarOps()
 
 __all__ = [
     'f', 'df', 'ddf', 'divided_difference', 'rho', 'rho_bar', 'rho_bar_partials',
@@ -42,12 +76,11 @@ _SERIES = 0.03      # |w| below this: series for T(w); above, the direct form lo
 _N_SERIES = 7       # terms of T for |w| < 0.03: (9e-4)**7 is far below double precision
 
 
-def f(u: np.ndarray, kc: np.ndarray) -> np.ndarray:
+def f(u: np.ndarray, kc: np.ndarray, ops=NP) -> np.ndarray:
     """f(u) = atanh(u / kc), accurate up to the barrier (kc - |u| is formed exactly)."""
-    u = np.asarray(u, dtype=float)
-    au = np.abs(u)
+    au = ops.abs(u)
     # atanh(a) = 0.5 log1p(2a / (1 - a)) with 1 - a = (kc - |u|) / kc
-    return np.sign(u) * 0.5 * np.log1p(2.0 * au / (kc - au))
+    return ops.sign(u) * 0.5 * ops.log1p(2.0 * au / (kc - au))
 
 
 def df(u: np.ndarray, kc: np.ndarray) -> np.ndarray:
@@ -63,22 +96,22 @@ def ddf(u: np.ndarray, kc: np.ndarray) -> np.ndarray:
 
 def _series_T(w2: np.ndarray) -> np.ndarray:
     """T(w) = (atanh(w) - w) / w^3 = sum_n w^(2n) / (2n + 3), by Horner in w^2."""
-    acc = np.zeros_like(w2)
+    acc = 0.0 * w2
     for n in range(_N_SERIES - 1, -1, -1):
         acc = acc * w2 + 1.0 / (2 * n + 3)
     return acc
 
 
-def _T(w: np.ndarray, F: np.ndarray | None = None) -> np.ndarray:
+def _T(w: np.ndarray, F: np.ndarray | None = None, ops=NP) -> np.ndarray:
     """T(w) = (atanh(w) - w) / w^3 for |w| < 1: series below 0.1, direct above.
 
     ``F`` is atanh(w) when the caller has it already.
     """
-    small = np.abs(w) < _SERIES
-    wd = np.where(small, 1.0, w)                  # keeps the discarded branch finite
+    small = ops.abs(w) < _SERIES
+    wd = ops.where(small, 1.0, w)                 # keeps the discarded branch finite
     # (where small, the direct branch is discarded: any finite value will do)
-    Fd = np.arctanh(np.where(small, 0.5, w)) if F is None else F
-    return np.where(small, _series_T(w * w), (Fd - wd) / (wd * wd * wd))
+    Fd = ops.atanh(ops.where(small, 0.5, w)) if F is None else F
+    return ops.where(small, _series_T(w * w), (Fd - wd) / (wd * wd * wd))
 
 
 def _g(u: np.ndarray) -> np.ndarray:
@@ -90,19 +123,19 @@ def _g(u: np.ndarray) -> np.ndarray:
     return -u * u / (2.0 + u) + 2.0 * s * s * s * _T(s)
 
 
-def _pieces(x, xd, kc):
+def _pieces(x, xd, kc, ops=NP):
     """Return (w, D, L, T, F) for the accurate forms; see the module docstring."""
     z = x - xd
     # D = kc^2 - x xd as a sum of two non-negative terms (no cancellation):
     #   z >= 0: (kc - x)(kc + xd) + kc z;   z < 0: (kc - xd)(kc + x) - kc z
-    kz_ = kc * np.abs(z)
-    D = np.where(z >= 0.0, (kc - x) * (kc + xd), (kc - xd) * (kc + x)) + kz_
+    kz_ = kc * ops.abs(z)
+    D = ops.where(z >= 0.0, (kc - x) * (kc + xd), (kc - xd) * (kc + x)) + kz_
     w = z * kc / D
-    near = np.abs(w) <= _W_BRANCH
-    F = np.where(near, np.arctanh(np.where(near, w, 0.0)), f(x, kc) - f(xd, kc))
+    near = ops.abs(w) <= _W_BRANCH
+    F = ops.where(near, ops.atanh(ops.where(near, w, 0.0)), f(x, kc, ops) - f(xd, kc, ops))
     zero = w == 0.0
-    L = np.where(zero, 1.0, F / np.where(zero, 1.0, w))
-    return w, D, L, _T(w, F), F
+    L = ops.where(zero, 1.0, F / ops.where(zero, 1.0, w))
+    return w, D, L, _T(w, F, ops), F
 
 
 def divided_difference(x, xd, kc) -> np.ndarray:
@@ -193,12 +226,13 @@ def _iblf_from(x, xd, kc, pieces):
     return np.where(near, v_near, v_far)
 
 
-def axis_terms(x, dx, xd, dxd, ddxd, kc, kz):
+def axis_terms(x, dx, xd, dxd, ddxd, kc, kz, ops=NP):
     """Everything the control law needs per axis, from one evaluation of the pieces.
 
     Returns (alpha (13), alpha_dot, phi (18)). V (6) is for monitoring: ``iblf_value``.
+    Arrays by default; ``ops=SCALAR`` evaluates the very same expressions on Python floats.
     """
-    pieces = _pieces(x, xd, kc)
+    pieces = _pieces(x, xd, kc, ops)
     rb, drb_dx, drb_dxd = _rho_bar_partials_from(x, xd, kc, pieces)
     z = x - xd
     alpha = -kz * z + dxd * rb                                                     # (13)

@@ -7,6 +7,7 @@ leading batch dimensions: q has shape (..., 3).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,15 @@ class RRPKinematics:
     def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(p(q), J(q)) sharing the trigonometry; shapes (..., 3) and (..., 3, 3)."""
         q = np.asarray(q, dtype=float)
+        if q.size == 3:                        # one arm: floats are ~5x faster than arrays
+            q1, q2, q3 = q.ravel().tolist()
+            s, c, s1, c1 = math.sin(q2), math.cos(q2), math.sin(q1), math.cos(q1)
+            qs, l1 = q3 * s, self.l1
+            x = np.array([q3 * c, l1 * c1 - qs * s1, l1 * s1 + qs * c1])
+            J = np.array([[0.0, -qs, c],
+                          [-l1 * s1 - qs * c1, -q3 * c * s1, -s * s1],
+                          [l1 * c1 - qs * s1, q3 * c * c1, s * c1]])
+            return x.reshape(q.shape), J.reshape(q.shape + (3,))
         q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
         s, c = np.sin(q2), np.cos(q2)
         s1, c1 = np.sin(q1), np.cos(q1)
