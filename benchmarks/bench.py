@@ -177,14 +177,14 @@ def bench_pingpong(quick: bool, domain: int) -> dict:
             'ratio_controller_to_pingpong': c['median_us'] / b['median_us']}
 
 
-def bench_lockstep(quick: bool, domain: int, pingpong_rate: float) -> dict:
+def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1) -> dict:
     e = Env(domain)
     dur = 2.0 if quick else 5.0
     try:
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER), '-p',
                  f'duration:={dur}', '-p', 'use_sim_time:=true'], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER), '-p',
-                 'use_sim_time:=true', '-p', 'state_decimation:=1'], 'controller')
+                 'use_sim_time:=true', '-p', f'state_decimation:={decimation}'], 'controller')
         time.sleep(3.0)
         t0 = time.monotonic()
         plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER), '-p',
@@ -195,14 +195,13 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float) -> dict:
         e.stop_all()
     log = (e.tmp / 'plant.log').read_text()
     summary = json.loads(log.split('plant summary: ')[-1].splitlines()[0])
-    start = [ln for ln in log.splitlines() if 'starting:' in ln]
     steps = summary['steps']
-    # the plant's own wall time from its start line is not printed; use the process time
-    rtf = dur / wall
-    return {'sim_time_s': dur, 'wall_s': wall, 'steps': steps, 'steps_per_second': steps / wall,
-            'real_time_factor_at_1khz': rtf, 'pingpong_rate_hz': pingpong_rate,
-            'ratio_steps_to_pingpong_rate': (steps / wall) / pingpong_rate,
-            'target_ratio': 0.6, 'includes_startup_s': bool(start) and 'about 0.1'}
+    run = summary['run_wall']            # from the first state to the end, start-up excluded
+    return {'sim_time_s': dur, 'process_wall_s': wall, 'run_wall_s': run, 'steps': steps,
+            'steps_per_second': steps / run, 'real_time_factor_at_1khz': dur / run,
+            'pingpong_rate_hz': pingpong_rate,
+            'ratio_steps_to_pingpong_rate': (steps / run) / pingpong_rate, 'target_ratio': 0.6,
+            'state_decimation': decimation}
 
 
 def bench_realtime(quick: bool, domain: int) -> dict:
@@ -450,6 +449,7 @@ def main(argv=None) -> int:
     if 'lockstep' in want:
         progress('lockstep closed loop')
         out['lockstep'] = bench_lockstep(a.quick, domain + 1, rate)
+        out['lockstep_decimation_10'] = bench_lockstep(a.quick, domain + 4, rate, 10)
     if 'realtime' in want:
         progress('realtime mode at 1 kHz')
         out['realtime'] = bench_realtime(a.quick, domain + 2)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .dynamics import PlantDivergedError, RRPDynamics
@@ -17,6 +19,8 @@ _DQ_LIMIT = 1e4
 def rk4_hold(dyn: RRPDynamics, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, dt: float,
              substeps: int) -> tuple[np.ndarray, np.ndarray]:
     """Integrate from t to t + dt with tau held, using ``substeps`` classic RK4 steps."""
+    if np.size(q) == 3 and np.size(dyn.m3) == 1:
+        return _rk4_one_arm(dyn, q, dq, tau, dt, substeps)
     h = dt / substeps
     for _ in range(substeps):
         k1q, k1v = dq, dyn.acceleration(q, dq, tau)
@@ -29,6 +33,30 @@ def rk4_hold(dyn: RRPDynamics, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, d
         q = q + (h / 6.0) * (k1q + 2.0 * k2q + 2.0 * k3q + k4q)
         dq = dq + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
     return q, dq
+
+
+def _rk4_one_arm(dyn, q, dq, tau, dt, substeps):
+    """The same RK4 on Python floats for one arm (no per-operation numpy overhead)."""
+    shape = np.shape(q)
+    x = np.asarray(q, dtype=float).ravel().tolist() + np.asarray(dq, dtype=float).ravel().tolist()
+    t1, t2, t3 = np.asarray(tau, dtype=float).ravel().tolist()
+    m3 = float(np.ravel(dyn.m3)[0])
+    sin, cos, tanh = math.sin, math.cos, math.tanh
+    acc = dyn._accel
+    h = dt / substeps
+
+    def f(s):
+        a = acc(s[0], s[1], s[2], s[3], s[4], s[5], t1, t2, t3, m3, sin, cos, tanh)
+        return (s[3], s[4], s[5], a[0], a[1], a[2])
+
+    for _ in range(substeps):
+        k1 = f(x)
+        k2 = f([xi + 0.5 * h * ki for xi, ki in zip(x, k1)])
+        k3 = f([xi + 0.5 * h * ki for xi, ki in zip(x, k2)])
+        k4 = f([xi + h * ki for xi, ki in zip(x, k3)])
+        x = [xi + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+             for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
+    return np.array(x[:3]).reshape(shape), np.array(x[3:]).reshape(shape)
 
 
 def check_state(t: float, q: np.ndarray, dq: np.ndarray) -> None:

@@ -22,6 +22,7 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
@@ -30,6 +31,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time
+from ibnlf_ros.nodes.fastpath import DirectLoop
 from ibnlf_ros.ros_params import declare_schema, read_schema
 
 from .arm import SimulatedArm
@@ -44,7 +46,10 @@ class _Finished(Exception):
 
 
 class PlantNode(Node):
-    def __init__(self, **kwargs) -> None:
+    """The commands (and, in realtime mode, the 1/dt tick) are served by a DirectLoop
+    (ibnlf_ros/nodes/fastpath.py); ``main`` spins it."""
+
+    def __init__(self, executor, **kwargs) -> None:
         super().__init__(PLANT_NODE, **kwargs)
         declare_schema(self, PLANT_SCHEMA)
         values = read_schema(self, PLANT_SCHEMA)
@@ -59,11 +64,14 @@ class PlantNode(Node):
         self._ready_since = None
         self.joints = self.cfg.joints
         self.state_pub = self.create_publisher(JointState, '/joint_states', 10)
-        self.clock_pub = self.create_publisher(Clock, '/clock', 10)
-        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', 10)
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)   # fewer waitables
+        self.clock_pub = self.create_publisher(Clock, '/clock', 10, event_callbacks=quiet)
+        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', 10,
+                                            event_callbacks=quiet)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_subscription(Float64MultiArray, '/effort_controller/commands',
-                                 self._on_command, 10)
+        self.loop = DirectLoop(self, executor)
+        self.loop.subscribe(Float64MultiArray, '/effort_controller/commands', self._on_command,
+                            10)
         self.stats = dict(steps=0, bad_commands=0, stale_answers=0, missing=0, late=0,
                           timeouts=0, resent_states=0, dropped_states=0, dropped_commands=0)
         self._held = np.zeros(3)                 # the command in effect (lockstep)
@@ -72,6 +80,7 @@ class PlantNode(Node):
         self._latest: np.ndarray | None = None      # latest valid command (realtime)
         self._fresh = False
         self._started = False
+        self._t_first = None
         self._waiting_since = None
         self._finished = False
         self.exit_code = 0
@@ -97,12 +106,13 @@ class PlantNode(Node):
         if time.monotonic() - self._ready_since < self.start_delay:
             return
         self._started = True
+        self._t_first = time.monotonic()
         self._start_timer.cancel()
         self.get_logger().info(f'starting: {subs} subscriber(s) on /joint_states, {pubs} '
                                f'command publisher(s)')
         self._publish_state()
         if self.cfg.mode == 'realtime':
-            self._timer = self.create_timer(self.cfg.dt, self._tick)
+            self.loop.periodic(self.cfg.dt, self._tick)
 
     # -- commands ------------------------------------------------------------------------
     def _valid(self, msg: Float64MultiArray) -> np.ndarray | None:
@@ -206,7 +216,6 @@ class PlantNode(Node):
             return
         q, dq = self.arm.measure()
         stamp = ns_to_time(self.arm.stamp_ns)
-        self._publish_clock()
         m = JointState()
         m.header.stamp = stamp
         m.name = list(self.joints)
@@ -214,7 +223,8 @@ class PlantNode(Node):
         m.velocity = dq.tolist()
         m.effort = self.arm.applied.tolist()
         self._waiting_since = time.monotonic()
-        self.state_pub.publish(m)
+        self.state_pub.publish(m)          # first: the controller starts while we go on
+        self._publish_clock()
         x = self.kin.fk(self.arm.q)
         p = PointStamped()
         p.header.stamp = stamp
@@ -225,7 +235,9 @@ class PlantNode(Node):
     def summary(self) -> dict:
         per = np.array(self._periods) if self._periods else np.zeros(1)
         steps = max(self.stats['steps'], 1)
-        return dict(self.stats, mode=self.cfg.mode, sim_time=self.arm.t,
+        run_wall = time.monotonic() - self._t_first if self._t_first else 0.0
+        return dict(self.stats, mode=self.cfg.mode, sim_time=self.arm.t, run_wall=run_wall,
+                    real_time_factor=self.arm.t / run_wall if run_wall > 0 else 0.0,
                     late_or_missing_percent=100.0 * (self.stats['late'] + self.stats['missing'])
                     / steps,
                     period_median_ms=float(np.median(per) * 1e3),
@@ -259,24 +271,24 @@ class PlantNode(Node):
 
 def main(args=None) -> int:
     rclpy.init(args=args)
+    ex = SingleThreadedExecutor()
     try:
-        node = PlantNode()
+        node = PlantNode(ex)
     except SystemExit as exc:
         print(exc, file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
-    ex = SingleThreadedExecutor()
     ex.add_node(node)
     code = 0
     try:
-        while rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
+        node.loop.spin()
     except _Finished:
         code = node.exit_code
     except (KeyboardInterrupt, ExternalShutdownException):
         print('plant summary: ' + json.dumps(node.summary()), flush=True)
     finally:
         ex.shutdown()
+        node.loop.destroy()
         node.destroy_node()
         rclpy.try_shutdown()
     return code

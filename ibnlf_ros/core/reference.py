@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -48,41 +49,15 @@ class Sinusoid:
         return np.abs(self.offset) + np.hypot(self.sin_amp, self.cos_amp)
 
 
-def _quintic_hermite(tau, h, p0, v0, a0, p1, v1, a1):
-    """Quintic through (p, v, a) at both ends of a segment of length h, at s = tau / h."""
-    s = tau / h
-    s2, s3 = s * s, s * s * s
-    s4, s5 = s3 * s, s3 * s2
-    # basis functions and their first/second derivatives w.r.t. s
-    H = [1 - 10 * s3 + 15 * s4 - 6 * s5, s - 6 * s3 + 8 * s4 - 3 * s5,
-         0.5 * (s2 - 3 * s3 + 3 * s4 - s5), 10 * s3 - 15 * s4 + 6 * s5,
-         -4 * s3 + 7 * s4 - 3 * s5, 0.5 * (s3 - 2 * s4 + s5)]
-    dH = [-30 * s2 + 60 * s3 - 30 * s4, 1 - 18 * s2 + 32 * s3 - 15 * s4,
-          0.5 * (2 * s - 9 * s2 + 12 * s3 - 5 * s4), 30 * s2 - 60 * s3 + 30 * s4,
-          -12 * s2 + 28 * s3 - 15 * s4, 0.5 * (3 * s2 - 8 * s3 + 5 * s4)]
-    ddH = [-60 * s + 180 * s2 - 120 * s3, -36 * s + 96 * s2 - 60 * s3,
-           0.5 * (2 - 18 * s + 36 * s2 - 20 * s3), 60 * s - 180 * s2 + 120 * s3,
-           -24 * s + 84 * s2 - 60 * s3, 0.5 * (6 * s - 24 * s2 + 20 * s3)]
-    hv = np.asarray(h)[..., None]
-    coeff = [p0, v0 * hv, a0 * hv * hv, p1, v1 * hv, a1 * hv * hv]
-    x = sum(b[..., None] * c for b, c in zip(H, coeff))
-    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / hv
-    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / (hv * hv)
-    return x, dx, ddx
-
-
-def _cubic_hermite(tau, h, p0, v0, p1, v1):
-    s = tau / h
-    s2, s3 = s * s, s * s * s
-    H = [2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s, -2 * s3 + 3 * s2, s3 - s2]
-    dH = [6 * s2 - 6 * s, 3 * s2 - 4 * s + 1, -6 * s2 + 6 * s, 3 * s2 - 2 * s]
-    ddH = [12 * s - 6, 6 * s - 4, -12 * s + 6, 6 * s - 2]
-    hv = np.asarray(h)[..., None]
-    coeff = [p0, v0 * hv, p1, v1 * hv]
-    x = sum(b[..., None] * c for b, c in zip(H, coeff))
-    dx = sum(b[..., None] * c for b, c in zip(dH, coeff)) / hv
-    ddx = sum(b[..., None] * c for b, c in zip(ddH, coeff)) / (hv * hv)
-    return x, dx, ddx
+# Hermite bases in the power basis: row i holds the coefficients of s^0..s^n of the basis
+# function that multiplies the i-th datum; the data are (p0, h v0, h^2 a0, p1, h v1, h^2 a1)
+# for the quintic, (p0, h v0, p1, h v1) for the cubic and (p0, p1) for the linear segment.
+_HERMITE = {
+    5: np.array([[1, 0, 0, -10, 15, -6], [0, 1, 0, -6, 8, -3], [0, 0, .5, -1.5, 1.5, -.5],
+                 [0, 0, 0, 10, -15, 6], [0, 0, 0, -4, 7, -3], [0, 0, 0, .5, -1, .5]], float),
+    3: np.array([[1, 0, -3, 2], [0, 1, -2, 1], [0, 0, 3, -2], [0, 0, -1, 1]], float),
+    1: np.array([[1, -1], [0, 1]], float),
+}
 
 
 class PointTrajectory:
@@ -111,35 +86,64 @@ class PointTrajectory:
         if np.any(np.diff(t) <= 0.0):
             raise ReferenceError_(f'time_from_start must increase strictly, got {t.tolist()}')
         self.t, self.x, self.v, self.a = t, x, v, a
+        # per segment k: coefficients (n+1, 3) of x(s) = sum_j c_j s^j, s = (t - t_k) / h_k
+        if t.size > 1:
+            h = np.diff(t)[:, None]
+            p0, p1, v0, v1, a0, a1 = x[:-1], x[1:], v[:-1] * h, v[1:] * h, \
+                a[:-1] * h * h, a[1:] * h * h
+            data = {5: [p0, v0, a0, p1, v1, a1], 3: [p0, v0, p1, v1], 1: [p0, p1]}[self.degree]
+            self._coef = np.einsum('ij,kic->kjc', _HERMITE[self.degree], np.stack(data, 1))
+            self._h = h[:, 0]
+            self._h_list = self._h.tolist()
+            self._t_list = t.tolist()
 
     @property
     def end_time(self) -> float:
         return float(self.t[-1])
 
     def sample(self, t):
+        if np.ndim(t) == 0 and self.t.size > 1:
+            return self._sample_one(float(t))
         t = np.asarray(t, dtype=float)
-        tt = np.clip(t, self.t[0], self.t[-1])
-        k = np.clip(np.searchsorted(self.t, tt, side='right') - 1, 0, max(self.t.size - 2, 0))
         if self.t.size == 1:
             x = np.broadcast_to(self.x[0], t.shape + (3,)).copy()
             return x, np.zeros_like(x), np.zeros_like(x)
-        h = self.t[k + 1] - self.t[k]
-        tau = tt - self.t[k]
-        if self.degree == 5:
-            x, dx, ddx = _quintic_hermite(tau, h, self.x[k], self.v[k], self.a[k],
-                                          self.x[k + 1], self.v[k + 1], self.a[k + 1])
-        elif self.degree == 3:
-            x, dx, ddx = _cubic_hermite(tau, h, self.x[k], self.v[k], self.x[k + 1],
-                                        self.v[k + 1])
-        else:
-            slope = (self.x[k + 1] - self.x[k]) / h[..., None]
-            x = self.x[k] + (tau / h)[..., None] * (self.x[k + 1] - self.x[k])
-            dx, ddx = slope, np.zeros_like(slope)
+        tt = np.clip(t, self.t[0], self.t[-1])
+        k = np.clip(np.searchsorted(self.t, tt, side='right') - 1, 0, self.t.size - 2)
+        h = self._h[k]
+        s = (tt - self.t[k]) / h
+        n = self.degree
+        j = np.arange(n + 1)
+        sp = s[..., None] ** j                                        # s^j
+        dsp = np.where(j > 0, j * s[..., None] ** np.maximum(j - 1, 0), 0.0)
+        ddsp = np.where(j > 1, j * (j - 1) * s[..., None] ** np.maximum(j - 2, 0), 0.0)
+        c = self._coef[k]                                             # (..., n+1, 3)
+        x = np.einsum('...j,...jc->...c', sp, c)
+        dx = np.einsum('...j,...jc->...c', dsp, c) / h[..., None]
+        ddx = np.einsum('...j,...jc->...c', ddsp, c) / (h * h)[..., None]
         outside = ((t < self.t[0]) | (t > self.t[-1]))[..., None]
         # before the first point: hold it; after the last: hold its position, zero velocity
         dx = np.where(outside, 0.0, dx)
         ddx = np.where(outside, 0.0, ddx)
         return x, dx, ddx
+
+    def _sample_one(self, t: float):
+        """``sample`` at one time: the same polynomial, without per-element array overhead."""
+        t0, tn = self._t_list[0], self._t_list[-1]
+        if t <= t0 or t >= tn:
+            x = self.x[0] if t <= t0 else self.x[-1]
+            if t < t0 or t > tn:
+                return x.copy(), np.zeros(3), np.zeros(3)
+        k = min(max(bisect.bisect_right(self._t_list, t) - 1, 0), len(self._t_list) - 2)
+        h = self._h_list[k]
+        s = (t - self._t_list[k]) / h
+        n = self.degree
+        sp = [s ** j for j in range(n + 1)]
+        dsp = [0.0] + [j * sp[j - 1] for j in range(1, n + 1)]
+        ddsp = [0.0, 0.0] + [j * (j - 1) * sp[j - 2] for j in range(2, n + 1)]
+        c = self._coef[k]
+        basis = np.array([sp, dsp, ddsp]) @ c                       # (3, 3): x, h dx, h^2 ddx
+        return basis[0], basis[1] / h, basis[2] / (h * h)
 
     def bounds(self, t0=None, t1=None, samples_per_segment: int = 32):
         """Per-axis max |x_d| over the whole trajectory, by dense sampling of each segment."""

@@ -13,7 +13,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -31,10 +32,10 @@ from .conversions import (
     MessageError,
     command_msg,
     joint_state_arrays,
-    ns_to_time,
     stamp_ns,
     trajectory_from_msg,
 )
+from .fastpath import DirectLoop
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS']
 
@@ -51,7 +52,10 @@ NEAR_BOUND = 0.05          # WARN when the barrier margin 1 - |x_i|/kc_i falls b
 
 
 class ControllerNode(Node):
-    def __init__(self, **kwargs) -> None:
+    """With ``executor``, /joint_states is served by a DirectLoop (see fastpath.py) and
+    ``spin()`` runs the node; without, everything goes through a normal executor."""
+
+    def __init__(self, executor=None, **kwargs) -> None:
         super().__init__(CONTROLLER_NODE, **kwargs)
         declare_schema(self, CONTROLLER_SCHEMA)
         values = read_schema(self, CONTROLLER_SCHEMA)
@@ -81,10 +85,21 @@ class ControllerNode(Node):
         self.add_post_set_parameters_callback(self._on_params_set)
 
         self.cmd_pub = self.create_publisher(Float64MultiArray, '/effort_controller/commands', 10)
-        self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}', 10)
+        # the state topics go without QoS event handlers: each handler is a waitable that
+        # rclpy's executor visits on every spin, and eight of them cost more than the law
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+        self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}', 10,
+                                                       event_callbacks=quiet)
                            for name in STATE_TOPICS}
+        self._state_msgs = {name: Vector3Stamped() for name in STATE_TOPICS}
+        for m in self._state_msgs.values():
+            m.header.frame_id = 'world'
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.create_subscription(JointState, '/joint_states', self._on_state, 10)
+        self.loop = DirectLoop(self, executor) if executor is not None else None
+        if self.loop is not None:
+            self.loop.subscribe(JointState, '/joint_states', self._on_state, 10)
+        else:
+            self.create_subscription(JointState, '/joint_states', self._on_state, 10)
         self.create_subscription(MultiDOFJointTrajectory, '~/reference', self._on_reference,
                                  REFERENCE_QOS)
         self.create_service(Trigger, '~/reset_adaptation', self._on_reset)
@@ -203,13 +218,12 @@ class ControllerNode(Node):
             self._publish_state(answered, d, xd)
 
     def _publish_state(self, t_ns: int, d, xd) -> None:
-        stamp = ns_to_time(t_ns)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
         for name, field in STATE_TOPICS.items():
-            v = xd if field == 'x_ref' else getattr(d, field)[0]
-            m = Vector3Stamped()
-            m.header.stamp = stamp
-            m.header.frame_id = 'world'
-            m.vector.x, m.vector.y, m.vector.z = float(v[0]), float(v[1]), float(v[2])
+            v = (xd if field == 'x_ref' else getattr(d, field)[0]).tolist()
+            m = self._state_msgs[name]          # reused: publish serialises at once
+            m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+            m.vector.x, m.vector.y, m.vector.z = v
             self.state_pubs[name].publish(m)
 
     def _fault(self, reason: str, answered: int | None) -> None:
@@ -278,17 +292,21 @@ class ControllerNode(Node):
 
 def main(args=None) -> int:
     rclpy.init(args=args)
+    ex = SingleThreadedExecutor()
     try:
-        node = ControllerNode()
+        node = ControllerNode(executor=ex)
     except SystemExit as exc:
         print(exc, flush=True)
         rclpy.try_shutdown()
         return 2
+    ex.add_node(node)
     try:
-        rclpy.spin(node)
+        node.loop.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        ex.shutdown()
+        node.loop.destroy()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -23,6 +23,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..bag import BagError, BagWriter, DiskFullError, TopicInfo, qos_yaml
 from ..msgdefs import UnknownTypeError, msgdef
+from .fastpath import DirectLoop
 
 __all__ = ['RecorderNode', 'main']
 
@@ -49,9 +50,12 @@ class _Stop(Exception):
 
 
 class RecorderNode(Node):
-    def __init__(self, bag: BagWriter, topics: list[str], regex: str | None = None,
+    def __init__(self, bag: BagWriter, topics: list[str], executor, regex: str | None = None,
                  **kwargs) -> None:
         super().__init__('recorder', **kwargs)
+        # every recorded topic is served by the direct loop (fastpath.py): the executor's
+        # per-message overhead would cap the rate far below a 1 kHz run's dozen topics
+        self.loop = DirectLoop(self, executor)
         self.bag = bag
         self.wanted = set(topics)
         self.regex = re.compile(regex) if regex else None
@@ -101,8 +105,8 @@ class RecorderNode(Node):
             except BagError as exc:
                 self._fail(exc)
                 return
-            self.subs[name] = self.create_subscription(
-                cls, name, self._writer_for(name), qos, raw=True)
+            self.subs[name] = self.loop.subscribe(cls, name, self._writer_for(name), qos,
+                                                  raw=True)
             self.get_logger().info(f'recording {name} ({typename})')
 
     def _writer_for(self, name: str):
@@ -144,13 +148,12 @@ def main(argv=None) -> int:
         print(f'record: {exc}', file=sys.stderr, flush=True)
         return 2
     rclpy.init(args=['record', *ros_args])
-    node = RecorderNode(bag, a.topics, a.regex)
     ex = SingleThreadedExecutor()
+    node = RecorderNode(bag, a.topics, ex, a.regex)
     ex.add_node(node)
     code = 0
     try:
-        while rclpy.ok():
-            ex.spin_once(timeout_sec=0.1)
+        node.loop.spin()
     except _Stop:
         code = 3 if isinstance(node.failed, DiskFullError) else 1
         print(f'record: {node.failed}', file=sys.stderr, flush=True)
@@ -161,6 +164,7 @@ def main(argv=None) -> int:
         print(f'record: closed {bag.path} with {bag.count} messages on {len(bag.topics)} '
               'topics', file=sys.stderr, flush=True)
         ex.shutdown()
+        node.loop.destroy()
         node.destroy_node()
         rclpy.try_shutdown()
     return code
