@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time
-from ibnlf_ros.nodes.fastpath import DirectLoop
+from ibnlf_ros.nodes.fastpath import DirectLoop, locked
 from ibnlf_ros.ros_params import declare_schema, read_schema
 
 from .arm import SimulatedArm
@@ -94,6 +94,7 @@ class PlantNode(Node):
                                f'RK4 substeps, q0 {self.arm.q.tolist()}')
 
     # -- start: wait for the controller (lockstep) -----------------------------------------
+    @locked
     def _try_start(self) -> None:
         if self._started:
             return
@@ -165,6 +166,7 @@ class PlantNode(Node):
             self._finish()
         self.stats['steps'] += 1
 
+    @locked
     def _check_timeout(self) -> None:
         if self._waiting_since is None or self._finished:
             return
@@ -252,6 +254,7 @@ class PlantNode(Node):
         print('plant summary: ' + json.dumps(self.summary()), flush=True)
         raise _Finished()
 
+    @locked
     def _publish_diagnostics(self, missing: bool = False) -> None:
         level = DiagnosticStatus.OK
         msg = f'{self.cfg.mode}: t = {self.arm.t:.3f} s'

@@ -103,6 +103,25 @@ def spin_until(executor, pred, timeout: float, what: str) -> None:
         executor.spin_once(timeout_sec=0.02)
 
 
+def call_service(executor, client, request, timeout: float = 30.0, attempts: int = 5):
+    """Call a service, sending the request again when no reply came in time.
+
+    Right after discovery a reply can be lost while the client's response reader is not yet
+    matched (a known DDS race: service_is_ready() only covers the request side). Every
+    service used with this helper is idempotent.
+    """
+    spin_until(executor, client.service_is_ready, timeout, 'the service')
+    for _ in range(attempts):
+        fut = client.call_async(request)
+        end = time.monotonic() + timeout / attempts
+        while not fut.done() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        if fut.done():
+            return fut.result()
+        client.remove_pending_request(fut)
+    raise AssertionError(f'no reply from {client.srv_name} after {attempts} attempts')
+
+
 def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -7,7 +7,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rosutil import Procs, spin_until
+from rosutil import Procs, call_service, spin_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
@@ -78,10 +78,7 @@ class Rig:
         return np.array(answers[0].data)
 
     def call(self, client, request):
-        spin_until(self.ros.executor, client.service_is_ready, 10, 'service')
-        fut = client.call_async(request)
-        spin_until(self.ros.executor, fut.done, 10, 'service reply')
-        return fut.result()
+        return call_service(self.ros.executor, client, request)
 
     def diag_messages(self, level=None):
         return [s.message for d in self.diags for s in d.status

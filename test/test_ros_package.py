@@ -5,7 +5,7 @@ import os
 import subprocess
 
 import pytest
-from rosutil import EXECUTABLES, INSTALL, LIB, Procs, new_domain, require_install, spin_until
+from rosutil import EXECUTABLES, INSTALL, LIB, Procs, call_service, new_domain, require_install
 
 pytestmark = pytest.mark.ros
 
@@ -42,11 +42,9 @@ def test_controller_started_with_ros_args_is_a_node_that_answers(tmp_path, ros):
         client = ros.node.create_client(
             __import__('rcl_interfaces.srv', fromlist=['GetParameters']).GetParameters,
             '/ibnlf_controller/get_parameters')
-        spin_until(ros.executor, lambda: client.service_is_ready(), 30, 'the controller')
         from rcl_interfaces.srv import GetParameters
-        fut = client.call_async(GetParameters.Request(names=['kz', 'state_timeout']))
-        spin_until(ros.executor, fut.done, 10, 'get_parameters')
-        vals = fut.result().values
+        vals = call_service(ros.executor, client,
+                            GetParameters.Request(names=['kz', 'state_timeout'])).values
         assert list(vals[0].double_array_value) == [4.0, 4.0, 4.0]
         assert vals[1].double_value == 0.5
     finally:

@@ -14,7 +14,7 @@ import pytest
 import yaml
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from rosutil import LIB, Procs, plant_summary, spin_until
+from rosutil import LIB, Procs, call_service, plant_summary, spin_until
 from std_msgs.msg import Float64MultiArray
 
 pytestmark = pytest.mark.ros
@@ -192,11 +192,10 @@ def test_gain_change_mid_run_splits_the_analysis_into_segments(ros, tmp_path):
     ros.node.create_subscription(Clock, '/clock', lambda m: t.__setitem__(0, m.clock.sec +
                                  1e-9 * m.clock.nanosec), 10)
     spin_until(ros.executor, lambda: t[0] >= 1.0, 120, 'sim time 1 s')
-    fut = client.call_async(SetParameters.Request(parameters=[Parameter(
+    res = call_service(ros.executor, client, SetParameters.Request(parameters=[Parameter(
         name='kw', value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
                                         double_array_value=[200.0, 20.0, 20.0]))]))
-    spin_until(ros.executor, fut.done, 10, 'the parameter change')
-    assert fut.result().results[0].successful
+    assert res.results[0].successful
     loop.finish()
     r = run_analyze(loop.procs.env, loop.bag, '--out', tmp_path / 'an', '--window', '0.5')
     assert r.returncode == 0, r.stderr

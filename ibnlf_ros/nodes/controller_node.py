@@ -35,7 +35,7 @@ from .conversions import (
     stamp_ns,
     trajectory_from_msg,
 )
-from .fastpath import DirectLoop
+from .fastpath import DirectLoop, locked
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS']
 
@@ -118,6 +118,7 @@ class ControllerNode(Node):
         self.decimation = int(v['state_decimation'])
         self.fault_action = v['fault_action']
 
+    @locked
     def _state_checks(self, v: dict) -> list[str]:
         """Reasons that need the running state: the whole set must build, and kc must hold."""
         try:
@@ -134,6 +135,7 @@ class ControllerNode(Node):
                            f'max |x_d| is {peak.tolist()}; expected max |x_d,i| < kc_i')
         return reasons
 
+    @locked
     def _on_params_set(self, params) -> None:
         self._pending = read_schema(self, CONTROLLER_SCHEMA)
 
@@ -144,6 +146,7 @@ class ControllerNode(Node):
         self.get_logger().info('new parameters in effect from this sample on')
 
     # -- reference -----------------------------------------------------------------------
+    @locked
     def _on_reference(self, msg: MultiDOFJointTrajectory) -> None:
         try:
             start, traj = trajectory_from_msg(msg)
@@ -235,6 +238,7 @@ class ControllerNode(Node):
         self.cmd_pub.publish(command_msg(tau, answered))
         self._report(ERROR, f'{reason}; fault action {self.fault_action}', now=True)
 
+    @locked
     def _check_stale(self) -> None:
         if self._last_state_time is None or self._stale:
             return
@@ -246,6 +250,7 @@ class ControllerNode(Node):
                         f'{self.state_timeout:g} s)', None)
 
     # -- services -----------------------------------------------------------------------
+    @locked
     def _on_reset(self, request, response):
         self.core.reset_adaptation()
         response.success = True
@@ -253,6 +258,7 @@ class ControllerNode(Node):
         self.get_logger().info(response.message)
         return response
 
+    @locked
     def _on_freeze(self, request, response):
         self.core.frozen = bool(request.data)
         response.success = True
@@ -271,6 +277,7 @@ class ControllerNode(Node):
         if now and time.monotonic() - self._last_diag_wall > 0.1:
             self._publish_diagnostics(reset=False)
 
+    @locked
     def _publish_diagnostics(self, reset: bool = True) -> None:
         self._last_diag_wall = time.monotonic()
         level, message = self._window

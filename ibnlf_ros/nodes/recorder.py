@@ -23,7 +23,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..bag import BagError, BagWriter, DiskFullError, TopicInfo, qos_yaml
 from ..msgdefs import UnknownTypeError, msgdef
-from .fastpath import DirectLoop
+from .fastpath import DirectLoop, locked
 
 __all__ = ['RecorderNode', 'main']
 
@@ -72,6 +72,7 @@ class RecorderNode(Node):
             return bool(self.regex.search(name))
         return True
 
+    @locked
     def _discover(self) -> None:
         for name, types in self.get_topic_names_and_types():
             if name in self.subs or not self._want(name) or not types:
@@ -119,6 +120,7 @@ class RecorderNode(Node):
                 self._fail(exc)
         return on_message
 
+    @locked
     def _flush(self) -> None:
         try:
             self.bag.flush()
