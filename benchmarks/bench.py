@@ -181,10 +181,11 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
     e = Env(domain)
     dur = 2.0 if quick else 5.0
     try:
+        # wired as the demo: no /clock subscribers but the plant's own
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER), '-p',
-                 f'duration:={dur}', '-p', 'use_sim_time:=true'], 'reference')
+                 f'duration:={dur}'], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER), '-p',
-                 'use_sim_time:=true', '-p', f'state_decimation:={decimation}'], 'controller')
+                 f'state_decimation:={decimation}', '-p', 'state_timeout:=1.0'], 'controller')
         time.sleep(3.0)
         t0 = time.monotonic()
         plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER), '-p',
@@ -204,16 +205,17 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
             'state_decimation': decimation}
 
 
-def bench_realtime(quick: bool, domain: int) -> dict:
+def bench_realtime(quick: bool, domain: int, decimation: int = 1) -> dict:
     e = Env(domain)
     dur = 3.0 if quick else 10.0
     try:
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER)], 'reference')
-        e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER), '-p',
-                 'state_timeout:=1.0'], 'controller')
+        e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
+                 '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}'],
+                'controller')
         time.sleep(3.0)
-        plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER), '-p',
-                         'mode:=realtime', '-p', f'duration:={dur}'], 'plant')
+        plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
+                         '-p', 'mode:=realtime', '-p', f'duration:={dur}'], 'plant')
         plant.wait(600)
     finally:
         e.stop_all()
@@ -223,7 +225,7 @@ def bench_realtime(quick: bool, domain: int) -> dict:
             'late': s['late'], 'missing': s['missing'], 'steps': s['steps'],
             'state_period_ms': {'median': s['period_median_ms'], 'p99': s['period_p99_ms'],
                                 'max': s['period_max_ms']},
-            'target_percent': 1.0}
+            'target_percent': 1.0, 'state_decimation': decimation}
 
 
 # -- 3 and 4. offline and batched -----------------------------------------------------------
@@ -417,19 +419,49 @@ def bench_analysis(quick: bool) -> dict:
     return {'bag_seconds': seconds, 'messages': count, 'bag_mb': size / 2 ** 20,
             'bag_write_s': write, 'analysis_msgs_per_second': n / ours,
             'raw_rosbags_read_msgs_per_second': n / raw, 'ratio_to_raw_read': raw / ours,
-            'target_ratio': 0.5}
+            'target_ratio': 0.5, 'bag_path': str(tmp / 'long')}
+
+
+# -- memory -----------------------------------------------------------------------------------
+
+def _child_peak_rss_mb(argv, env) -> float:
+    p = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, _, usage = os.wait4(p.pid, 0)
+    return usage.ru_maxrss / 1024.0
+
+
+def bench_memory(quick: bool, domain: int, long_bag: Path | None) -> dict:
+    e = Env(domain)
+    bare = _child_peak_rss_mb([sys.executable, '-c', (
+        'import rclpy, time; rclpy.init(); n = rclpy.create_node("bare"); '
+        't = time.time()\nwhile time.time() - t < 1.0: rclpy.spin_once(n, timeout_sec=0.1)')],
+        e.env)
+    out = e.tmp / 'demo'
+    subprocess.run([str(LIB / 'demo'), '--scenario', 'paper', '--duration', '2.0', '--out',
+                    str(out)], env=e.env, capture_output=True, timeout=600)
+    nodes = json.loads((out / 'logs' / 'rss.json').read_text())
+    res = {'bare_rclpy_node_mb': bare, 'demo_nodes_peak_mb': nodes,
+           'ratio_to_bare': {k: v / bare for k, v in nodes.items()}}
+    short = e.tmp / 'short'
+    make_long_bag(short, 30.0)
+    res['analyze_30s_bag_mb'] = _child_peak_rss_mb(
+        [str(LIB / 'analyze'), str(short), '--out', str(e.tmp / 'a1')], e.env)
+    if long_bag is not None:
+        res['analyze_long_bag_mb'] = _child_peak_rss_mb(
+            [str(LIB / 'analyze'), str(long_bag), '--out', str(e.tmp / 'a2')], e.env)
+    return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='benchmarks/run', description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
-                    help='core offline pingpong lockstep realtime recorder analysis')
+                    help='core offline pingpong lockstep realtime recorder analysis memory')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
     want = set(a.only or ['core', 'offline', 'pingpong', 'lockstep', 'realtime', 'recorder',
-                          'analysis'])
+                          'analysis', 'memory'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
@@ -453,6 +485,8 @@ def main(argv=None) -> int:
     if 'realtime' in want:
         progress('realtime mode at 1 kHz')
         out['realtime'] = bench_realtime(a.quick, domain + 2)
+        out['realtime_decimation_10'] = bench_realtime(a.quick, domain + 6, 10)
+
     if 'recorder' in want:
         progress('recorder')
         out['recorder_write_path'] = bench_recorder_write(a.quick)
@@ -460,6 +494,10 @@ def main(argv=None) -> int:
     if 'analysis' in want:
         progress('analysis')
         out['analysis'] = bench_analysis(a.quick)
+    if 'memory' in want:
+        progress('memory')
+        long_bag = Path(out['analysis']['bag_path']) if 'analysis' in out else None
+        out['memory'] = bench_memory(a.quick, domain + 5, long_bag)
     out['total_s'] = time.perf_counter() - t_all
     text = json.dumps(out, indent=2)
     print(text)

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from .core.errors import ScenarioError
+from .nodes.reference_node import PRELOAD
 from .scenario import load_scenario
 
 __all__ = ['main', 'Launcher']
@@ -73,6 +74,18 @@ class Launcher:
             except subprocess.TimeoutExpired:
                 print(f'demo: {name} did not stop on {sig.name}', file=sys.stderr)
         return p.poll()
+
+    def peak_rss_mb(self) -> dict:
+        """Peak resident memory (VmHWM) of each running child, in MiB."""
+        out = {}
+        for name, p in self.procs.items():
+            try:
+                for line in Path(f'/proc/{p.pid}/status').read_text().splitlines():
+                    if line.startswith('VmHWM:'):
+                        out[name] = int(line.split()[1]) / 1024.0
+            except OSError:
+                pass
+        return out
 
     def stop_all(self) -> dict:
         codes = {name: self.stop(name) for name in reversed(list(self.procs))}
@@ -145,10 +158,14 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
               startup_timeout, 'the recorder', spin)
         if not L.alive('record'):
             raise RuntimeError('the recorder exited at start:\n' + L.tail('record'))
+        # The controller computes from the state stamps alone, so it needs no /clock; the
+        # reference needs it only when the run outlasts what it sends at start-up. Every
+        # Python subscriber of a 1 kHz /clock costs a core's worth of executor time.
+        sim = 'true' if sc.duration > PRELOAD else 'false'
         L.start('reference', [*_exe('reference'), '--ros-args', '--params-file', params,
-                              '-p', dur, '-p', 'use_sim_time:=true'])
+                              '-p', dur, '-p', f'use_sim_time:={sim}'])
         L.start('controller', [*_exe('controller'), '--ros-args', '--params-file', params,
-                               '-p', 'use_sim_time:=true', '-p', 'state_decimation:=1'])
+                               '-p', 'state_decimation:=1', '-p', 'state_timeout:=1.0'])
         _wait(lambda: state['ref'] or not L.alive('controller'), startup_timeout,
               'the controller to accept the reference', spin)
         if not L.alive('controller'):
@@ -187,6 +204,8 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
         result.update(sim_time=state['t'], run_wall=run_wall,
                       real_time_factor=state['t'] / run_wall)
     finally:
+        result['peak_rss_mb'] = L.peak_rss_mb()
+        (logdir / 'rss.json').write_text(json.dumps(result['peak_rss_mb']) + '\n')
         codes = L.stop_all()
         result['exit_codes'] = codes
         ex.shutdown()
@@ -229,6 +248,8 @@ def main(argv=None) -> int:
     print(format_table(an['items'][0]))
     print(f'demo: {res["sim_time"]:.3f} s of sim time in {res["run_wall"]:.1f} s wall '
           f'(real-time factor {res["real_time_factor"]:.2f}); total {res["wall"]:.1f} s')
+    rss = ', '.join(f'{k} {v:.0f}' for k, v in res.get('peak_rss_mb', {}).items())
+    print(f'demo: peak memory [MiB]: {rss}')
     print(f'demo: bag    {res["bag"]}')
     print(f'demo: report {out / "metrics.json"}, {out / "figure.png"}')
     return 0

@@ -131,7 +131,14 @@ class PlantNode(Node):
         if tau is None or self._finished:
             return
         if self.cfg.mode == 'realtime':
+            # the answer to the last state: integrate the interval now, so that the tick has
+            # only to publish (a later answer in the same interval is counted as stale)
+            if self._fresh:
+                self.stats['stale_answers'] += 1
+                return
             self._latest, self._fresh = tau, True
+            if not self._at_end():
+                self._advance(tau)
             return
         if not self._started or self._waiting_since is None:
             self.stats['stale_answers'] += 1
@@ -187,16 +194,16 @@ class PlantNode(Node):
         if self._last_tick is not None:
             self._periods.append(now - self._last_tick)
         self._last_tick = now
+        if self._at_end():
+            self._finish()
         if not self._fresh:
+            # no answer in time: the arm moves on with the command held, as a real one would
             if self._latest is None:
                 self.stats['missing'] += 1
             else:
                 self.stats['late'] += 1
-        tau = self._latest if self._latest is not None else np.zeros(3)
+            self._advance(self._latest if self._latest is not None else np.zeros(3))
         self._fresh = False
-        if self._at_end():
-            self._finish()
-        self._advance(tau)
         self._publish_state()
 
     # -- output --------------------------------------------------------------------------
