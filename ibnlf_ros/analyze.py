@@ -17,7 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .bagread import BagInputError, decode_float64_multi_array, decode_vector3_stamped, open_run
+from .bagread import (
+    BagInputError,
+    decode_commands_batch,
+    decode_float64_multi_array,
+    decode_vector3_stamped_batch,
+    open_run,
+)
 from .core.metrics import DEFAULT_WINDOW, compute_metrics
 from .report import format_comparison, format_table, write_figure, write_metrics
 
@@ -31,13 +37,9 @@ VECTOR_TOPICS = {'x': f'{NS}/task_position', 'x_ref': f'{NS}/task_reference',
 GAIN_PARAMS = ('kc', 'kz', 'kw', 'gamma', 'sigma', 'sigma_p', 'delta', 'effort_limit')
 
 
-def _series(rows: list) -> tuple[np.ndarray, np.ndarray]:
-    if not rows:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    a = np.array(rows)
-    t = a[:, 0].astype(np.int64)
+def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(t, kind='stable')
-    return t[order], a[order, 1:].astype(float)
+    return t[order], v[order]
 
 
 def _param_value(v):
@@ -75,9 +77,9 @@ def load_run(path) -> dict:
         if missing:
             raise BagInputError(f'{path}: lacks the topics {missing} that the analysis needs '
                                 f'(it has {sorted(topics)})')
-        rows = {k: [] for k in VECTOR_TOPICS}
+        raws = {k: [] for k in VECTOR_TOPICS}
         by_topic = {v: k for k, v in VECTOR_TOPICS.items()}
-        tau_rows, tau_unstamped = [], []
+        cmd_raws = []
         events, diag_kc = [], None
         conns = [c for c in reader.connections
                  if c.topic in by_topic or c.topic in ('/effort_controller/commands',
@@ -86,13 +88,9 @@ def load_run(path) -> dict:
         for c, _, raw in reader.messages(connections=conns):
             n_msgs += 1
             if c.topic in by_topic:
-                rows[by_topic[c.topic]].append(decode_vector3_stamped(raw))
+                raws[by_topic[c.topic]].append(raw)      # decoded below, vectorised
             elif c.topic == '/effort_controller/commands':
-                labels, data = decode_float64_multi_array(raw)
-                if labels and labels[0].startswith('stamp=') and len(data) == 3:
-                    tau_rows.append((int(labels[0][6:]), *data))
-                elif len(data) == 3:
-                    tau_unstamped.append(tuple(data))
+                cmd_raws.append(raw)
             elif c.topic == '/parameter_events':
                 m = reader.deserialize(raw, c.msgtype)
                 if m.node.lstrip('/') != NS.lstrip('/'):
@@ -111,17 +109,26 @@ def load_run(path) -> dict:
     finally:
         reader.close()
 
-    t_x, x = _series(rows['x'])
-    t_r, x_ref = _series(rows['x_ref'])
-    t_w, wn = _series(rows['weight_norms'])
-    t_m, margin = _series(rows['margin'])
+    t_x, x = _sorted(*decode_vector3_stamped_batch(raws['x']))
+    t_r, x_ref = _sorted(*decode_vector3_stamped_batch(raws['x_ref']))
+    t_w, wn = _sorted(*decode_vector3_stamped_batch(raws['weight_norms']))
+    t_m, margin = _sorted(*decode_vector3_stamped_batch(raws['margin']))
+    t_c, tau_c, other = decode_commands_batch(cmd_raws)
+    tau_unstamped = []
+    for raw in other:                              # commands of another shape, one by one
+        labels, data = decode_float64_multi_array(raw)
+        if labels and labels[0].startswith('stamp=') and len(data) == 3:
+            t_c = np.append(t_c, int(labels[0][6:]))
+            tau_c = np.vstack([tau_c, data])
+        elif len(data) == 3:
+            tau_unstamped.append(tuple(data))
     if t_x.size == 0:
         raise BagInputError(f'{path}: has no messages on {VECTOR_TOPICS["x"]}; nothing to '
                             'analyse')
     # align everything on the state stamps
     common = np.intersect1d(np.intersect1d(t_x, t_r), t_w)
-    if tau_rows:
-        t_tau, tau = _series(tau_rows)
+    if t_c.size:
+        t_tau, tau = _sorted(t_c, tau_c)
         # the last command for each stamp wins (a fault can answer a stamp twice)
         _, last = np.unique(t_tau[::-1], return_index=True)
         idx = t_tau.size - 1 - last

@@ -19,7 +19,8 @@ import yaml
 from .bag import recover_mcap
 
 __all__ = ['BagInputError', 'open_run', 'RunBag', 'decode_vector3_stamped',
-           'decode_float64_multi_array', 'MCAP_MAGIC']
+           'decode_float64_multi_array', 'decode_vector3_stamped_batch',
+           'decode_commands_batch', 'MCAP_MAGIC']
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 
@@ -50,6 +51,59 @@ def decode_float64_multi_array(buf: bytes) -> tuple[list[str], np.ndarray]:
     (count,) = struct.unpack_from('<I', buf, 4 + off)
     off = (off + 4 + 7) & ~7
     return labels, np.frombuffer(buf, '<f8', count, 4 + off)
+
+
+def _groups(raws: list[bytes]):
+    """Messages grouped by length, each group as an (n, L) uint8 array and its indices."""
+    by_len: dict[int, list[int]] = {}
+    for i, r in enumerate(raws):
+        by_len.setdefault(len(r), []).append(i)
+    for length, idx in by_len.items():
+        buf = b''.join(raws[i] for i in idx)
+        yield np.array(idx), np.frombuffer(buf, np.uint8).reshape(len(idx), length)
+
+
+def decode_vector3_stamped_batch(raws: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised ``decode_vector3_stamped``: (stamps_ns (n,), xyz (n, 3)).
+
+    In CDR the three float64 of the vector are the last 24 bytes whatever the frame_id,
+    and the stamp sits at bytes 4..12.
+    """
+    n = len(raws)
+    t = np.empty(n, dtype=np.int64)
+    v = np.empty((n, 3))
+    for idx, a in _groups(raws):
+        sec = a[:, 4:8].copy().view('<i4')[:, 0].astype(np.int64)
+        nsec = a[:, 8:12].copy().view('<u4')[:, 0].astype(np.int64)
+        t[idx] = sec * 1_000_000_000 + nsec
+        v[idx] = a[:, -24:].copy().view('<f8')
+    return t, v
+
+
+def decode_commands_batch(raws: list[bytes]) -> tuple[np.ndarray, np.ndarray, list]:
+    """Commands with one ``stamp=<ns>`` dimension and 3 efforts, vectorised:
+    (stamps_ns (m,), efforts (m, 3), the raws of any other shape)."""
+    ts, vs, other = [], [], []
+    for idx, a in _groups(raws):
+        ndim = a[:, 4:8].copy().view('<u4')[:, 0]
+        slen = a[:, 8:12].copy().view('<u4')[:, 0]
+        ok = (ndim == 1) & (a[:, 12:18] == np.frombuffer(b'stamp=', np.uint8)).all(axis=1)
+        for n in np.unique(slen[ok]).tolist():
+            rows = ok & (slen == n)
+            sub_a = a[rows]
+            digits = sub_a[:, 18:12 + n - 1].astype(np.int64) - 48
+            end = (12 + n + 3) & ~3                        # label padded, then size, stride
+            count = sub_a[:, end + 12:end + 16].copy().view('<u4')[:, 0]
+            good = (digits >= 0).all(axis=1) & (digits <= 9).all(axis=1) & (count == 3)
+            if digits.shape[1] == 0 or not good.all():
+                other += [raws[i] for i in idx[rows]]
+                continue
+            ts.append(digits @ (10 ** np.arange(digits.shape[1] - 1, -1, -1, dtype=np.int64)))
+            vs.append(sub_a[:, -24:].copy().view('<f8'))
+        other += [raws[i] for i in idx[~ok]]
+    if not ts:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), other
+    return np.concatenate(ts), np.concatenate(vs), other
 
 
 def _is_mcap(path: Path) -> bool:
