@@ -81,17 +81,23 @@ def load_run(path) -> dict:
         by_topic = {v: k for k, v in VECTOR_TOPICS.items()}
         cmd_raws = []
         events, diag_kc = [], None
-        conns = [c for c in reader.connections
-                 if c.topic in by_topic or c.topic in ('/effort_controller/commands',
-                                                       '/parameter_events', '/diagnostics')]
+        # no connection filter: an unchunked MCAP is scanned whole anyway, and rosbags' merge
+        # of filtered connections costs more than skipping what is not needed
+        sink = {c.id: raws[by_topic[c.topic]] for c in reader.connections if c.topic in by_topic}
+        sink.update({c.id: cmd_raws for c in reader.connections
+                     if c.topic == '/effort_controller/commands'})
+        slow = {c.id for c in reader.connections
+                if c.topic in ('/parameter_events', '/diagnostics')}
         n_msgs = 0
-        for c, _, raw in reader.messages(connections=conns):
+        for c, _, raw in reader.messages():
             n_msgs += 1
-            if c.topic in by_topic:
-                raws[by_topic[c.topic]].append(raw)      # decoded below, vectorised
-            elif c.topic == '/effort_controller/commands':
-                cmd_raws.append(raw)
-            elif c.topic == '/parameter_events':
+            dst = sink.get(c.id)
+            if dst is not None:
+                dst.append(raw)                          # decoded below, vectorised
+                continue
+            if c.id not in slow:
+                continue
+            if c.topic == '/parameter_events':
                 m = reader.deserialize(raw, c.msgtype)
                 if m.node.lstrip('/') != NS.lstrip('/'):
                     continue
