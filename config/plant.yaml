@@ -58,6 +58,12 @@ plant:
     joints: ['joint1', 'joint2', 'joint3']
     # Stop after this much sim time; 0 runs forever [s] (read-only)
     duration: 0.0
+    # Fault injection: every N-th state is not published (the arm moves on with the command held); 0: off (read-only)
+    inject_drop_state_every: 0
+    # Fault injection: every N-th command is lost (the previous one stays held); 0: off (read-only)
+    inject_drop_command_every: 0
+    # Fault injection (lockstep): wall time to hold back every state before publishing it [s] (read-only)
+    inject_state_delay: 0.0
     # Subscribers of /joint_states to wait for before the first state (read-only)
     wait_for_subscribers: 1
     # Wall time to wait after the subscribers appeared (lets a recorder match every topic) [s] (read-only)

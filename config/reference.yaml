@@ -18,7 +18,7 @@ reference:
     waypoints: [0.2, 0.64, 0.84]
     # Spacing of the points sent [s] (read-only)
     point_spacing: 0.01
-    # Length of each message of an endless trajectory [s] (read-only)
+    # Length of each message of a trajectory longer than 30 s or endless [s] (read-only)
     segment_duration: 2.0
     # A segment is sent this long before the previous one ends [s] (read-only)
     lookahead: 1.0

@@ -103,7 +103,8 @@ REFERENCE_SCHEMA = (
        read_only=True),
     _P('point_spacing', 'double', 0.01, 'Spacing of the points sent', 's', min=0.0,
        min_exclusive=True, read_only=True),
-    _P('segment_duration', 'double', 2.0, 'Length of each message of an endless trajectory',
+    _P('segment_duration', 'double', 2.0, 'Length of each message of a trajectory longer than '
+       '30 s or endless',
        's', min=0.0, min_exclusive=True, read_only=True),
     _P('lookahead', 'double', 1.0, 'A segment is sent this long before the previous one ends',
        's', min=0.0, read_only=True),

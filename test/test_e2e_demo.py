@@ -106,7 +106,8 @@ def test_two_independent_readers_agree_with_what_was_published(demo):
     # declared parameters go out before discovery matches the recorder (volatile QoS), so the
     # channel is what must be there; changes during a run are counted in test_ros_recorder
     assert '/parameter_events' in counts and counts.get('/rosout', 0) >= 1
-    assert counts.get('/diagnostics', 0) >= 1 and counts.get(f'{NS}/reference', 0) >= 5
+    # a 10 s trajectory goes out whole, as one latched message
+    assert counts.get('/diagnostics', 0) >= 1 and counts.get(f'{NS}/reference', 0) == 1
     mc = {}
     with open(bag / 'bag_0.mcap', 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])

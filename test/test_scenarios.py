@@ -52,3 +52,17 @@ def test_bad_scenario_files_are_refused_with_the_reason(tmp_path, text, msg):
 def test_missing_scenario_file():
     with pytest.raises(ScenarioError, match="scenario file '/no/such.yaml' does not exist"):
         load_scenario('/no/such.yaml')
+
+
+def test_reference_segments_cover_a_long_trajectory_without_gaps():
+    from ibnlf_ros.core.reference import PointTrajectory
+    from ibnlf_ros.nodes.reference_node import segment_points
+    sc = load_scenario('paper')
+    ref = sc.make_reference()
+    t0, t1 = 34.0, 36.0
+    rel, x, dx, ddx = segment_points(ref, t0, t1, 0.01)
+    assert rel[0] == 0.0 and rel[-1] == pytest.approx(2.0) and len(rel) == 201
+    seg = PointTrajectory(rel, x, dx, ddx)
+    ts = np.linspace(0.0, 2.0, 777)
+    for got, want in zip(seg.sample(ts), ref.sample(t0 + ts)):
+        assert np.max(np.abs(got - want)) < 1e-8

@@ -80,13 +80,18 @@ class DirectLoop:
         """Wait up to ``timeout`` s for the direct subscriptions; run what arrived."""
         with self.lock:
             subs = list(self._subs)
-        ws = _rclpy.WaitSet(len(subs), 2, 0, 0, 0, 0, self.node.context.handle)
-        for s in subs:
-            ws.add_subscription(s.handle)
-        ws.add_guard_condition(self._sigint.handle)
-        ws.add_guard_condition(self._wake.handle)
-        ws.wait(int(timeout * 1e9))
-        ready = ws.get_ready_entities('subscription')
+        try:
+            ws = _rclpy.WaitSet(len(subs), 2, 0, 0, 0, 0, self.node.context.handle)
+            for s in subs:
+                ws.add_subscription(s.handle)
+            ws.add_guard_condition(self._sigint.handle)
+            ws.add_guard_condition(self._wake.handle)
+            ws.wait(int(timeout * 1e9))
+            ready = ws.get_ready_entities('subscription')
+        except Exception:                      # noqa: BLE001
+            if self.node.context.ok():
+                raise
+            return 0                           # shut down (SIGINT/SIGTERM) meanwhile
         n = 0
         for s in subs:
             if s.handle.pointer not in ready:

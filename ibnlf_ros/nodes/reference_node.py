@@ -1,11 +1,14 @@
 """The reference node ``reference``: publishes a scenario's task-space reference.
 
 Messages are MultiDOFJointTrajectory segments on ``/ibnlf_controller/reference`` with a
-transient-local (latched) QoS, so a controller started later still receives them. Segments
-that start within the first PRELOAD seconds go out at once; later ones (long or endless
-trajectories) go out ``lookahead`` seconds before they start, following the node's clock
-(sim time when ``use_sim_time`` is set). Each is stamped with its absolute start time on that
-clock; before a sim clock runs that is 0 for the first segment, which means "now".
+transient-local (latched) QoS, so a controller started later still receives them.
+
+- A trajectory of at most PRELOAD seconds goes out whole, as one message with a zero stamp:
+  it starts "now", at the controller's next state, whatever clock either node runs on.
+- A longer or endless one goes out in segments of ``segment_duration``, each ``lookahead``
+  seconds before it starts on this node's clock (run it with ``use_sim_time`` in a
+  simulation). The first carries a zero stamp; the others their start time on this clock, so
+  the two clocks must be the same one (sim time in simulation, or synchronised wall time).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from .conversions import trajectory_to_msg
 
 __all__ = ['ReferenceNode', 'segment_points', 'main']
 
-PRELOAD = 60.0      # [s] of trajectory sent at start-up
+PRELOAD = 30.0      # [s]: a trajectory this short goes out whole, as one message
 
 
 def segment_points(ref, t0: float, t1: float, spacing: float):
@@ -58,6 +61,8 @@ class ReferenceNode(Node):
         self._tick()
 
     def _segment_bounds(self, k: int):
+        if 0 < self.duration <= PRELOAD:
+            return 0.0, self.duration          # short: the whole trajectory at once
         t0 = k * self.segment
         t1 = t0 + self.segment
         if self.duration > 0:
@@ -65,6 +70,8 @@ class ReferenceNode(Node):
         return t0, t1
 
     def _done(self) -> bool:
+        if 0 < self.duration <= PRELOAD:
+            return self._next >= 1
         return self.duration > 0 and self._next * self.segment >= self.duration - 1e-12
 
     def _tick(self) -> None:
@@ -74,12 +81,12 @@ class ReferenceNode(Node):
         elapsed = (now_ns - self._t0_ns) * 1e-9
         while not self._done():
             t0, t1 = self._segment_bounds(self._next)
-            if t0 > PRELOAD and t0 - self.lookahead > elapsed:
+            if self._next > 0 and t0 - self.lookahead > elapsed:
                 break
             rel, x, dx, ddx = segment_points(self.ref, t0, t1, self.spacing)
-            # absolute start on this node's clock; before a sim clock runs t0 is 0, and the
-            # first segment's zero stamp means "now", the start of the simulation
-            start = self._t0_ns + int(round(t0 * 1e9))
+            # the first message starts "now" (zero stamp); later segments are stamped with
+            # their start on this node's clock, counted from when the first went out
+            start = 0 if self._next == 0 else self._t0_ns + int(round(t0 * 1e9))
             self.pub.publish(trajectory_to_msg(start, rel, x, dx, ddx))
             self._next += 1
             self.get_logger().info(f'sent segment {self._next}: [{t0:g}, {t1:g}] s, '
