@@ -11,9 +11,11 @@ the recording cleanly and keeps what was written (exit status 3).
 from __future__ import annotations
 
 import argparse
+import collections
 import importlib
 import re
 import sys
+import threading
 import time
 
 import rclpy
@@ -61,8 +63,15 @@ class RecorderNode(Node):
         self.regex = re.compile(regex) if regex else None
         self.subs = {}
         self.failed: BagError | None = None
+        # Messages are queued by the taking thread and written by a writer thread: a disk
+        # that stalls for tens of ms must not stop the taking, or the publishers' KEEP_LAST
+        # history overwrites what the recorder has not acknowledged yet.
+        self._queue: collections.deque = collections.deque()
+        self._bag_lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._writer = threading.Thread(target=self._write_loop, name='bag-writer', daemon=True)
+        self._writer.start()
         self.create_timer(0.1, self._discover)
-        self.create_timer(0.05, self._flush)
         self._discover()
 
     def _want(self, name: str) -> bool:
@@ -101,8 +110,9 @@ class RecorderNode(Node):
                 else DurabilityPolicy.VOLATILE)
             type_hash = str(pubs[0].topic_type_hash) if pubs[0].topic_type_hash else ''
             try:
-                self.bag.add_topic(TopicInfo(name, typename, text, qos_yaml(profiles),
-                                             type_hash))
+                with self._bag_lock:
+                    self.bag.add_topic(TopicInfo(name, typename, text, qos_yaml(profiles),
+                                                 type_hash))
             except BagError as exc:
                 self._fail(exc)
                 return
@@ -111,21 +121,39 @@ class RecorderNode(Node):
             self.get_logger().info(f'recording {name} ({typename})')
 
     def _writer_for(self, name: str):
-        bag = self.bag
+        push = self._queue.append
 
         def on_message(data: bytes) -> None:
-            try:
-                bag.write(name, data, time.time_ns())
-            except BagError as exc:
-                self._fail(exc)
+            push((name, data, time.time_ns()))          # written by the writer thread
         return on_message
 
-    @locked
-    def _flush(self) -> None:
+    def _write_loop(self) -> None:
+        """Write what was taken, in order; flush at least every 10 ms; drain on stop."""
+        q, bag = self._queue, self.bag
+        last_flush = time.monotonic()
         try:
-            self.bag.flush()
+            while True:
+                if not q:
+                    if self._stopping.is_set():
+                        break
+                    time.sleep(0.001)
+                with self._bag_lock:
+                    for _ in range(len(q)):
+                        name, data, t = q.popleft()
+                        bag.write(name, data, t)
+                    now = time.monotonic()
+                    if now - last_flush >= bag.flush_interval:
+                        bag.flush()
+                        last_flush = now
         except BagError as exc:
-            self._fail(exc)
+            self.failed = exc
+            self.loop.running = False                   # stops the taking loop too
+            self.loop._wake.trigger()
+
+    def stop_writing(self) -> None:
+        """Drain the queue into the bag and stop the writer thread."""
+        self._stopping.set()
+        self._writer.join(timeout=30.0)
 
     def _fail(self, exc: BagError) -> None:
         self.failed = exc
@@ -157,11 +185,14 @@ def main(argv=None) -> int:
     try:
         node.loop.spin()
     except _Stop:
-        code = 3 if isinstance(node.failed, DiskFullError) else 1
-        print(f'record: {node.failed}', file=sys.stderr, flush=True)
+        pass
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        node.stop_writing()
+        if node.failed is not None:
+            code = 3 if isinstance(node.failed, DiskFullError) else 1
+            print(f'record: {node.failed}', file=sys.stderr, flush=True)
         bag.close()
         print(f'record: closed {bag.path} with {bag.count} messages on {len(bag.topics)} '
               'topics', file=sys.stderr, flush=True)
