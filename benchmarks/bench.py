@@ -425,9 +425,19 @@ def bench_analysis(quick: bool) -> dict:
 # -- memory -----------------------------------------------------------------------------------
 
 def _child_peak_rss_mb(argv, env) -> float:
+    """Peak RSS of a child program, from /proc/<pid>/status VmHWM polled until it exits
+    (rusage would count the pages of this large parent the child was forked from)."""
     p = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _, _, usage = os.wait4(p.pid, 0)
-    return usage.ru_maxrss / 1024.0
+    peak = 0.0
+    while p.poll() is None:
+        try:
+            for line in Path(f'/proc/{p.pid}/status').read_text().splitlines():
+                if line.startswith('VmHWM:'):
+                    peak = max(peak, int(line.split()[1]) / 1024.0)
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.02)
+    return peak
 
 
 def bench_memory(quick: bool, domain: int, long_bag: Path | None) -> dict:

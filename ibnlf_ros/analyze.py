@@ -37,6 +37,34 @@ VECTOR_TOPICS = {'x': f'{NS}/task_position', 'x_ref': f'{NS}/task_reference',
 GAIN_PARAMS = ('kc', 'kz', 'kw', 'gamma', 'sigma', 'sigma_p', 'delta', 'effort_limit')
 
 
+CHUNK = 50_000      # raw messages held per topic before they are decoded to arrays
+
+
+class _Chunks(list):
+    """Raw messages of one topic, decoded every CHUNK into compact arrays (32 B a sample
+    instead of about 100 B of bytes objects)."""
+
+    def __init__(self, decode) -> None:
+        super().__init__()
+        self.decode = decode
+        self.parts: list[tuple] = []
+
+    def compact(self) -> None:
+        if self:
+            self.parts.append(self.decode(list(self)))
+            self.clear()
+
+    def result(self) -> tuple:
+        self.compact()
+        if not self.parts:
+            return self.decode([])
+        if len(self.parts[0]) == 3:        # commands: (t, v, other raws)
+            return (np.concatenate([p[0] for p in self.parts]),
+                    np.concatenate([p[1] for p in self.parts]),
+                    [r for p in self.parts for r in p[2]])
+        return tuple(np.concatenate([p[k] for p in self.parts]) for k in range(2))
+
+
 def _sorted(t: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(t, kind='stable')
     return t[order], v[order]
@@ -77,9 +105,9 @@ def load_run(path) -> dict:
         if missing:
             raise BagInputError(f'{path}: lacks the topics {missing} that the analysis needs '
                                 f'(it has {sorted(topics)})')
-        raws = {k: [] for k in VECTOR_TOPICS}
+        raws = {k: _Chunks(decode_vector3_stamped_batch) for k in VECTOR_TOPICS}
         by_topic = {v: k for k, v in VECTOR_TOPICS.items()}
-        cmd_raws = []
+        cmd_raws = _Chunks(decode_commands_batch)
         events, diag_kc = [], None
         # no connection filter: an unchunked MCAP is scanned whole anyway, and rosbags' merge
         # of filtered connections costs more than skipping what is not needed
@@ -93,7 +121,9 @@ def load_run(path) -> dict:
             n_msgs += 1
             dst = sink.get(c.id)
             if dst is not None:
-                dst.append(raw)                          # decoded below, vectorised
+                dst.append(raw)                          # decoded in chunks, vectorised
+                if len(dst) >= CHUNK:
+                    dst.compact()
                 continue
             if c.id not in slow:
                 continue
@@ -115,11 +145,11 @@ def load_run(path) -> dict:
     finally:
         reader.close()
 
-    t_x, x = _sorted(*decode_vector3_stamped_batch(raws['x']))
-    t_r, x_ref = _sorted(*decode_vector3_stamped_batch(raws['x_ref']))
-    t_w, wn = _sorted(*decode_vector3_stamped_batch(raws['weight_norms']))
-    t_m, margin = _sorted(*decode_vector3_stamped_batch(raws['margin']))
-    t_c, tau_c, other = decode_commands_batch(cmd_raws)
+    t_x, x = _sorted(*raws['x'].result())
+    t_r, x_ref = _sorted(*raws['x_ref'].result())
+    t_w, wn = _sorted(*raws['weight_norms'].result())
+    t_m, margin = _sorted(*raws['margin'].result())
+    t_c, tau_c, other = cmd_raws.result()
     tau_unstamped = []
     for raw in other:                              # commands of another shape, one by one
         labels, data = decode_float64_multi_array(raw)

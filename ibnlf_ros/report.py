@@ -14,6 +14,7 @@ import numpy as np
 __all__ = ['write_figure', 'write_metrics', 'format_table', 'format_comparison', 'RunSeries']
 
 AXES = ('x1', 'x2', 'x3')
+MAX_POINTS = 20_000
 
 
 class RunSeries(dict):
@@ -80,6 +81,11 @@ def write_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
     fig, axs = plt.subplots(4, 3, figsize=(13, 10), sharex=True)
     colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
     for r, run in enumerate(runs):
+        # a long run is drawn from at most MAX_POINTS samples per line (a stride): the
+        # panels are an overview; the metrics use every sample
+        step = max(1, int(np.ceil(len(run['t']) / MAX_POINTS)))
+        run = {k: (v[::step] if isinstance(v, np.ndarray) and v.ndim >= 1 and k != 'kc'
+                   else v) for k, v in run.items()}
         t = np.asarray(run['t'])
         c = colors[r % len(colors)]
         lab = run.get('label', '')
