@@ -384,17 +384,6 @@ def make_long_bag(path: Path, seconds: float) -> int:
     return bag.count
 
 
-def _peak_rss_mb(argv) -> tuple[float, float]:
-    p = subprocess.run(['/usr/bin/time', '-v', *argv], capture_output=True, text=True) \
-        if Path('/usr/bin/time').exists() else None
-    if p is None:
-        return float('nan'), float('nan')
-    for ln in p.stderr.splitlines():
-        if 'Maximum resident set size' in ln:
-            return float(ln.split(':')[1]) / 1024, 0.0
-    return float('nan'), 0.0
-
-
 def bench_analysis(quick: bool) -> dict:
     from rosbags.highlevel import AnyReader
 

@@ -1,0 +1,25 @@
+"""The benchmark command still runs and prints its JSON (no timing is asserted, SPEC 9)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_benchmark_command_prints_figures_with_their_baselines():
+    r = subprocess.run([sys.executable, str(ROOT / 'benchmarks' / 'bench.py'), '--quick',
+                        '--only', 'core', 'offline'], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    core = doc['core_step']
+    assert {'median_us', 'p99_us', 'min_us', 'max_us'} <= set(core['step'])
+    assert core['bare_rbf_eval']['median_us'] > 0 and core['ratio_step_to_rbf'] > 0
+    off = doc['offline']
+    assert off['montecarlo_runs'] == 64 and off['ratio_batched_to_serial'] > 0
+    assert 'bench: core step' in r.stderr                        # progress
