@@ -57,6 +57,7 @@ def test_sigkill_during_a_1khz_run_loses_at_most_100ms(ros, tmp_path):
     from ibnlf_ros.bag import recover_mcap
     info = recover_mcap(bag / 'killed_0.mcap', tmp_path / 'rec.mcap')
     lost = sent - info['messages']
+    print(f'SIGKILL at {rate:.0f} Hz: lost {lost} of {sent} messages')
     assert info['truncated'] or info['messages'] == sent
     assert lost <= 0.1 * rate, f'lost {lost} of {sent} messages at {rate:.0f} Hz'
     # the analysis reads it too, and says what it recovered (here it lacks the run's topics)
