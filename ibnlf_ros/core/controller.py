@@ -175,9 +175,7 @@ class IblfController:
 
         # forward Euler of (22)-(23) over the measured interval, with the derivative of the
         # previous sample; no step when dt <= 0 (stamps not increasing)
-        h = min(dt, p.max_adaptation_dt) if dt > 0.0 else 0.0
-        if self.frozen:
-            h = 0.0
+        h = min(dt, p.max_adaptation_dt) if dt > 0.0 and not self.frozen else 0.0
         if h > 0.0 and st.active.any():
             # (22) W += h W_dot = W (1 - h Gamma sigma) - h Gamma omega S^T, in place
             a = st.active[:, None]
@@ -238,7 +236,7 @@ class IblfController:
             x=x, dx=dx, z=z, omega=omega, alpha=alpha, dalpha=dalpha, tau_x=tau_x,
             tau_unsaturated=tau_raw, weight_norms=np.sqrt(np.einsum('nil,nil->ni', st.W, st.W)),
             p_hat=st.p_hat.copy(), barrier_margin=margin, saturated=saturated,
-            violation=violation, adapted_dt=np.full(self.batch, h if not self.frozen else 0.0),
+            violation=violation, adapted_dt=np.full(self.batch, h),
             dt_capped=dt > p.max_adaptation_dt)
         if not np.isfinite(tau).all():       # cannot happen by construction; never publish NaN
             raise NonFiniteInputError(f'internal error: non-finite effort {tau.tolist()}')
@@ -250,7 +248,7 @@ class IblfController:
         try:
             arr = np.array(values, dtype=float)              # the common case: five (3,)
             if arr.shape != (5, 3):
-                arr = np.array(np.broadcast_arrays(*values), dtype=float)
+                raise ValueError('not five 3-vectors')
         except ValueError:
             try:
                 arr = np.array(np.broadcast_arrays(*values), dtype=float)
