@@ -130,6 +130,9 @@ class PlantNode(Node):
         tau = self._valid(msg)
         if tau is None or self._finished:
             return
+        if not self._started:                     # nothing asked for it yet
+            self.stats['stale_answers'] += 1
+            return
         if self.cfg.mode == 'realtime':
             # the answer to the last state: integrate the interval now, so that the tick has
             # only to publish (a later answer in the same interval is counted as stale)
@@ -140,7 +143,7 @@ class PlantNode(Node):
             if not self._at_end():
                 self._advance(tau)
             return
-        if not self._started or self._waiting_since is None:
+        if self._waiting_since is None:
             self.stats['stale_answers'] += 1
             return
         answered = command_stamp(msg)
