@@ -154,6 +154,18 @@ def test_invalid_sets_are_rejected_whole_with_the_reason(rig, params, reason):
     assert np.allclose(after, before, rtol=1e-12)
 
 
+def test_a_parameter_of_the_wrong_type_is_refused_with_the_old_values_kept(rig):
+    rig.send_reference()
+    freeze(rig)
+    before = rig.state(dq=(0.3, 0.2, 0.1))
+    wrong = Parameter(name='kz', value=ParameterValue(type=ParameterType.PARAMETER_STRING,
+                                                      string_value='fast'))
+    res = rig.call(rig.set_atomic, SetParametersAtomically.Request(
+        parameters=[_dparam('kw', [300.0, 30.0, 30.0]), wrong]))
+    assert not res.result.successful and 'type' in res.result.reason.lower()
+    assert np.array_equal(rig.state(dq=(0.3, 0.2, 0.1)), before)
+
+
 def test_read_only_parameter_is_refused(rig):
     res = rig.call(rig.set_params, SetParameters.Request(parameters=[Parameter(
         name='nn.nodes', value=ParameterValue(type=ParameterType.PARAMETER_INTEGER,
