@@ -11,14 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['write_figure', 'write_metrics', 'format_table', 'format_comparison', 'RunSeries']
+__all__ = ['write_figure', 'write_metrics', 'format_table', 'format_comparison']
 
 AXES = ('x1', 'x2', 'x3')
 MAX_POINTS = 20_000
-
-
-class RunSeries(dict):
-    """Time series of one run: t, x, x_ref, z, tau, weight_norms (+ kc, label)."""
 
 
 def write_metrics(path: Path, metrics: Mapping | Sequence[Mapping]) -> Path:

@@ -11,7 +11,7 @@ from ibnlf_ros.core.schema import ParamSpec, merge
 
 from .dynamics import RRPDynamicsParams
 
-__all__ = ['PLANT_SCHEMA', 'PLANT_NODE', 'plant_config_from', 'PlantConfig', 'MODES']
+__all__ = ['PLANT_SCHEMA', 'PLANT_NODE', 'PlantConfig', 'MODES']
 
 PLANT_NODE = 'plant'
 MODES = ('lockstep', 'realtime')
@@ -121,6 +121,3 @@ class PlantConfig:
         dq0 = np.linalg.solve(kin.jacobian(q0), vel) if np.any(vel) else np.zeros(3)
         return q0, dq0
 
-
-def plant_config_from(values: Mapping[str, object]) -> PlantConfig:
-    return PlantConfig(values)

@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time
-from ibnlf_ros.nodes.fastpath import DirectLoop, locked
+from ibnlf_ros.nodes.fastpath import HIGH_RATE_DEPTH, DirectLoop, locked
 from ibnlf_ros.ros_params import declare_schema, read_schema
 
 from .arm import SimulatedArm
@@ -63,10 +63,11 @@ class PlantNode(Node):
         self.start_delay = float(values['start_delay'])
         self._ready_since = None
         self.joints = self.cfg.joints
-        self.state_pub = self.create_publisher(JointState, '/joint_states', 10)
+        self.state_pub = self.create_publisher(JointState, '/joint_states', HIGH_RATE_DEPTH)
         quiet = PublisherEventCallbacks(use_default_callbacks=False)   # fewer waitables
-        self.clock_pub = self.create_publisher(Clock, '/clock', 10, event_callbacks=quiet)
-        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', 10,
+        self.clock_pub = self.create_publisher(Clock, '/clock', HIGH_RATE_DEPTH,
+                                               event_callbacks=quiet)
+        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', HIGH_RATE_DEPTH,
                                             event_callbacks=quiet)
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.loop = DirectLoop(self, executor)
@@ -300,10 +301,7 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         print('plant summary: ' + json.dumps(node.summary()), flush=True)
     finally:
-        ex.shutdown()
-        node.loop.destroy()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.loop.shutdown()
     return code
 
 

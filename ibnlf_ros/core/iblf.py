@@ -67,7 +67,7 @@ NP = _NumpyOps()
 SCALAR = _ScalarOps()
 
 __all__ = [
-    'f', 'df', 'ddf', 'divided_difference', 'rho', 'rho_bar', 'rho_bar_partials',
+    'f', 'divided_difference', 'rho', 'rho_bar', 'rho_bar_partials',
     'virtual_control', 'virtual_control_rate', 'barrier_term', 'iblf_value', 'axis_terms',
 ]
 
@@ -81,17 +81,6 @@ def f(u: np.ndarray, kc: np.ndarray, ops=NP) -> np.ndarray:
     au = ops.abs(u)
     # atanh(a) = 0.5 log1p(2a / (1 - a)) with 1 - a = (kc - |u|) / kc
     return ops.sign(u) * 0.5 * ops.log1p(2.0 * au / (kc - au))
-
-
-def df(u: np.ndarray, kc: np.ndarray) -> np.ndarray:
-    """f'(u) = kc / (kc^2 - u^2)."""
-    return kc / ((kc - u) * (kc + u))
-
-
-def ddf(u: np.ndarray, kc: np.ndarray) -> np.ndarray:
-    """f''(u) = 2 kc u / (kc^2 - u^2)^2."""
-    d = (kc - u) * (kc + u)
-    return 2.0 * kc * u / (d * d)
 
 
 def _series_T(w2: np.ndarray) -> np.ndarray:

@@ -193,10 +193,6 @@ class ReferenceManager:
         self._segments = [(s, tr) for s, tr in self._segments if s < start_ns]
         self._segments.append((start_ns, traj))
 
-    def clear(self) -> None:
-        self._segments.clear()
-        self._early.clear()
-
     def sample(self, t_ns: int):
         if self._last_t is None:
             for start, traj in self._early:

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 
-from .errors import NonFiniteInputError, ParameterError, ShapeError
+from .errors import ParameterError
 
-__all__ = ['axis_vector', 'positive_vector', 'finite_array']
+__all__ = ['axis_vector', 'positive_vector']
 
 
 def axis_vector(name: str, value, length: int = 3) -> np.ndarray:
@@ -35,13 +33,3 @@ def positive_vector(name: str, value, length: int = 3, allow_zero: bool = False)
         raise ParameterError(f'{name} must be {expected} on every axis, got {arr.tolist()}')
     return arr
 
-
-def finite_array(name: str, value, shape: Sequence[int]) -> np.ndarray:
-    """Check an input array's trailing shape and finiteness; used on the hot path."""
-    arr = np.asarray(value, dtype=float)
-    if arr.shape[-len(shape):] != tuple(shape):
-        raise ShapeError(f'{name} must have shape (..., {", ".join(map(str, shape))}), '
-                         f'got {arr.shape}')
-    if not np.all(np.isfinite(arr)):
-        raise NonFiniteInputError(f'{name} must be finite, got {arr.tolist()}')
-    return arr

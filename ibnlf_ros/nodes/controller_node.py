@@ -35,7 +35,7 @@ from .conversions import (
     stamp_ns,
     trajectory_from_msg,
 )
-from .fastpath import DirectLoop, locked
+from .fastpath import HIGH_RATE_DEPTH, DirectLoop, locked
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS']
 
@@ -84,11 +84,13 @@ class ControllerNode(Node):
         install_validator(self, CONTROLLER_SCHEMA, extra=self._state_checks)
         self.add_post_set_parameters_callback(self._on_params_set)
 
-        self.cmd_pub = self.create_publisher(Float64MultiArray, '/effort_controller/commands', 10)
-        # the state topics go without QoS event handlers: each handler is a waitable that
-        # rclpy's executor visits on every spin, and eight of them cost more than the law
+        self.cmd_pub = self.create_publisher(Float64MultiArray, '/effort_controller/commands',
+                                             HIGH_RATE_DEPTH)
+        # the state topics go without the default QoS-event handlers (fewer waitables for the
+        # executor); the command topic keeps them: a QoS mismatch there is what users must see
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}', 10,
+        self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}',
+                                                       HIGH_RATE_DEPTH,
                                                        event_callbacks=quiet)
                            for name in STATE_TOPICS}
         self._state_msgs = {name: Vector3Stamped() for name in STATE_TOPICS}
@@ -312,10 +314,7 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        ex.shutdown()
-        node.loop.destroy()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.loop.shutdown()
     return 0
 
 

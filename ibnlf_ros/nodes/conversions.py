@@ -6,7 +6,6 @@ expected, for /diagnostics.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -125,6 +124,3 @@ def command_stamp(msg: Float64MultiArray) -> int | None:
             return None
     return None
 
-
-def finite_list(values) -> bool:
-    return all(isinstance(v, float) and math.isfinite(v) for v in values)

@@ -30,7 +30,12 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerGuardCondition
 
-__all__ = ['DirectLoop', 'locked']
+__all__ = ['DirectLoop', 'locked', 'HIGH_RATE_DEPTH']
+
+# History depth of the 1 kHz publishers. A reliable KEEP_LAST writer overwrites what a slow
+# reader has not acknowledged yet; with the default 10 a recorder that stalls for 10 ms (GIL,
+# disk) loses a burst. 100 samples is 100 ms of slack at 1 kHz, and costs a few kB.
+HIGH_RATE_DEPTH = 100
 
 
 def locked(method):
@@ -155,3 +160,10 @@ class DirectLoop:
         self._sigint.destroy()
         self._wake.destroy()
         self.io.destroy_node()
+
+    def shutdown(self) -> None:
+        """Tear down in order: executor, this loop, the node, then rclpy."""
+        self.executor.shutdown()
+        self.destroy()
+        self.node.destroy_node()
+        rclpy.try_shutdown()

@@ -196,10 +196,7 @@ def main(argv=None) -> int:
         bag.close()
         print(f'record: closed {bag.path} with {bag.count} messages on {len(bag.topics)} '
               'topics', file=sys.stderr, flush=True)
-        ex.shutdown()
-        node.loop.destroy()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.loop.shutdown()
     return code
 
 
