@@ -31,11 +31,14 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
-  <!-- robots from their URDF (robot: urdf, model: urdf): Pinocchio, and the Panda's URDF of
-       the panda scenario from example-robot-data; both are ROS packages of Jazzy (on PyPI:
-       pin, example-robot-data) -->
+  <!-- robots from their URDF (robot: urdf, model: urdf): Pinocchio, released into Jazzy as
+       ros-jazzy-pinocchio (on PyPI: pin). The Panda URDF of the panda scenario comes from
+       example-robot-data, which is NOT released into Jazzy (jazzy/distribution.yaml has no
+       such repository), so rosdep has no key for it: on a ROS install,
+       `pip install example-robot-data==6.0.0` (or build it from source in the workspace, where
+       package://example-robot-data/... resolves share/example-robot-data). Only the panda
+       scenario needs it; without it that scenario fails naming the missing package. -->
   <exec_depend>pinocchio</exec_depend>
-  <exec_depend>example-robot-data</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>

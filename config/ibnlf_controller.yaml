@@ -30,8 +30,8 @@ ibnlf_controller:
     p_hat_initial: [0.1, 0.1, 0.1]
     # Initial value of every NN weight, used at reset
     weight_initial: 0.0
-    # Bound on the task-space mass (arm + payload) the safety brake plans with: braking from v stops within v^2 / (2 a), a = 0.2 min effort_limit / safety_mass [kg]
-    safety_mass: 2.5
+    # Bound on the task-space mass (arm + payload) the safety brake plans with (5.5 bounds the RRP arm with a 1 kg payload outside its keep-out cylinder: 5.07): braking from v stops within v^2 / (2 a), a = 0.2 min effort_limit / safety_mass [kg]
+    safety_mass: 5.5
     # A longer gap between states is capped to this in the adaptation step [s]
     max_adaptation_dt: 0.01
     nn:

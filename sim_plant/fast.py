@@ -295,6 +295,7 @@ if numba is not None:
         decel, gain = cp[10, 0], cp[10, 1]
         zone, stiff = cp[8], cp[9]
         brake = scratch[11]
+        boxb = scratch[16]                  # the box's part of the brake
         braking = False
         for a in range(3):
             s_ = _sign(x[a])
@@ -303,6 +304,7 @@ if numba is not None:
             push = gain * max(v - math.sqrt(2.0 * decel * max(hh, 0.0)), 0.0)
             push = push + stiff[a] * max(zone[a] - hh, 0.0)
             brake[a] = -s_ * push
+            boxb[a] = brake[a]
         r = math.sqrt(x[1] ** 2 + x[2] ** 2)
         sr = r if r > 0.0 else 1.0
         n1, n2 = x[1] / sr, x[2] / sr
@@ -327,11 +329,20 @@ if numba is not None:
         if pick or viol:
             ts = scratch[13]
             tt = scratch[14]
+            # saturation.yield_to_safety: tracking does not push against an acting barrier
+            ft = scratch[17]
+            for a in range(3):
+                fa = tx[a] + phi[a]
+                ft[a] = 0.0 if (boxb[a] != 0.0 and boxb[a] * fa < 0.0) else fa
+            if pr > 0.0 and r > 0.0:
+                c_ = n1 * ft[1] + n2 * ft[2]
+                if c_ < 0.0:
+                    ft[1] = ft[1] - c_ * n1
+                    ft[2] = ft[2] - c_ * n2
             for j in range(3):
                 ts[j] = ((brake[0] - phi[0]) * J[0, j] + (brake[1] - phi[1]) * J[1, j]
                          + (brake[2] - phi[2]) * J[2, j]) + spin[j]
-                tt[j] = ((tx[0] + phi[0]) * J[0, j] + (tx[1] + phi[1]) * J[1, j]
-                         + (tx[2] + phi[2]) * J[2, j])
+                tt[j] = ft[0] * J[0, j] + ft[1] * J[1, j] + ft[2] * J[2, j]
             # saturation.allocate
             sigma_ = 1.0
             for j in range(3):
@@ -388,7 +399,7 @@ if numba is not None:
         for i in prange(n):
             if status[i] != 0:
                 continue
-            scratch = np.empty((16, 12))
+            scratch = np.empty((18, 12))
             E = np.empty(fval.shape)
             qm = np.empty(3)
             dqm = np.empty(3)

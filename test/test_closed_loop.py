@@ -1,5 +1,6 @@
 """Closed-loop simulations asserting the paper's claims, and that `tuned` learns."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -116,17 +117,30 @@ def test_25N_on_the_prismatic_joint_within_limits_of_100_keeps_the_box():
     assert max(m['peak_tau']) <= 100.0
 
 
-def test_90N_is_outside_the_condition_and_is_reported_with_exit_4(tmp_path):
-    # before: runaway to max |x|/kc = [13.6, 3.4, 26.2]; 90 + 9.8 N > 0.8 * 100 N
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'limits-90N', '--out',
-                          str(tmp_path), '--duration', '4'], capture_output=True, text=True,
+def test_90N_outside_the_condition_still_keeps_the_box():
+    # before: runaway to max |x|/kc = [13.6, 3.4, 26.2]; 90 + 9.8 N > 0.8 * 100 N, so not
+    # promised, but within the static limit: the brakes now hold it, reporting a shortfall
+    sc = load_scenario('limits-90N')
+    m = metrics_of(sc, simulate(dataclasses.replace(sc, duration=4.0)))
+    assert m['violations'] == 0, m['max_abs_x_over_kc']
+    assert max(m['peak_shortfall']) > 0.0 and max(m['peak_tau']) <= 100.0
+
+
+def test_110N_beyond_the_limit_leaves_the_box_is_reported_with_exit_4_and_pushed_back(tmp_path):
+    # 110 N outward on the prismatic joint against a limit of 100: no law can hold it
+    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'limits-110N', '--out',
+                          str(tmp_path), '--duration', '3'], capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 4, (res.returncode, res.stdout[-2000:], res.stderr[-2000:])
     assert 'LEFT THE BOX' in res.stdout and 'LEFT THE BOX' in res.stderr
     assert 'the actuators could not hold it' in res.stdout
     m = json.loads((tmp_path / 'metrics.json').read_text())
     assert m['violations'] > 0 and max(m['peak_shortfall']) > 0.0
-    assert max(m['max_abs_x_over_kc']) < 2.0            # bounded: pushed back, no runaway
+    # outside, the push back gives the prismatic joint its whole limit, inwards, every sample
+    log = simulate_batch(dataclasses.replace(load_scenario('limits-110N'), duration=2.0))
+    out = log['violation'][:, 0]
+    assert out.any()
+    assert np.all(log['tau'][out, 0, 2] == -100.0), np.unique(log['tau'][out, 0, 2])
 
 
 def test_weights_freeze_while_saturated_and_the_run_recovers_after(tuned):

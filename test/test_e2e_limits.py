@@ -36,8 +36,8 @@ def test_a_disturbance_and_a_payload_step_inside_the_feasible_set_keep_the_box(t
 
 
 def test_outside_the_feasible_set_the_demo_reports_leaving_the_box_and_exits_4(tmp_path):
-    """90 N against a limit of 100 with gravity on top: not promised, and reported."""
-    r = _demo(tmp_path, 'limits-90N', 3.0)
+    """110 N against a limit of 100 on the prismatic joint: no law can hold it; reported."""
+    r = _demo(tmp_path, 'limits-110N', 3.0)
     assert r.returncode == 4, r.stdout[-3000:] + r.stderr[-3000:]
     assert 'LEFT THE BOX' in r.stderr
     m = json.loads((tmp_path / 'out' / 'metrics.json').read_text())

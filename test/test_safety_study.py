@@ -83,3 +83,31 @@ def test_safety_command_refuses_bad_arguments(tmp_path):
     res = subprocess.run([sys.executable, '-m', 'sim_plant.safety', 'tuned', '--runs', '0',
                           '--out', str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and '--runs must be >= 1, got 0' in res.stderr
+
+
+# Four draws of `safety tuned --runs 1000 --seed 1` (runs 248, 279, 582, 924): every joint near
+# its bound from t = 0, the NN untrained. They left the box (up to 17 kc) before tracking
+# yielded to the brakes (saturation.yield_to_safety) and the brake planned with a true mass
+# bound (safety_mass 5.5 kg, not 2.5): the tracking law cancelled the keep-out brake on the
+# prismatic joint and pulled the arm through its singular cylinder, then into a face.
+HEAVY_DRAWS = {
+    'q0': np.array([[-2.097873, 1.800917, 0.590768], [0.954432, 1.389517, 0.629125],
+                    [-2.003505, 1.465755, 1.247846], [-1.660205, 1.569315, 0.850798]]),
+    'payload': np.array([0.2171, 0.7146, 0.4448, 0.5315]),
+    'd': np.array([[78.15, 53.704, -61.46], [78.779, 41.911, -59.031],
+                   [-74.076, -46.579, -57.611], [-53.995, -18.903, -64.642]]),
+}
+
+
+def test_loads_near_every_bound_from_t0_keep_the_box(tuned):
+    from sim_plant.simulate import simulate_batch
+    sc = with_limits(tuned, 100.0, (1e-4, 1e-3), 3.0, seed=1)
+    load = np.abs(HEAVY_DRAWS['d']) + gravity_bound(sc, HEAVY_DRAWS['payload'])
+    assert np.all(load <= FEASIBLE_FRACTION * 100.0)             # inside the promise
+    assert np.all(load.max(axis=1) >= 0.7 * 100.0)               # and near its edge
+    d = HEAVY_DRAWS['d']
+    log = simulate_batch(sc, HEAVY_DRAWS['q0'], np.zeros((4, 3)), HEAVY_DRAWS['payload'],
+                         record=False, disturbance=lambda t: d)
+    s = log['summary']
+    assert np.all(s['violations'] == 0), s['max_abs_x_over_kc']
+    assert np.all(s['peak_tau'] <= 100.0)

@@ -214,3 +214,53 @@ def test_the_quick_one_robot_test_agrees_with_the_array_path(x, dx, dq, tau):
     assert quick or not acts
     if np.hypot(x[1], x[2]) > 1e-9:
         assert quick == acts, (quick, acts)
+
+
+def _yield_case(f_t, xs, push_axes, r_push):
+    """A box brake acting on ``push_axes`` (towards the centre) and a keep-out push r_push."""
+    box = np.where(push_axes, -np.sign(xs) * 50.0, 0.0)
+    r = np.hypot(xs[:, 1], xs[:, 2])
+    keep = np.zeros_like(xs)
+    keep[:, 1], keep[:, 2] = xs[:, 1] / r * r_push, xs[:, 2] / r * r_push
+    return box, keep
+
+
+@settings(max_examples=300, deadline=None)
+@given(f_t=arrays(np.float64, (3, 3), elements=st.floats(-300.0, 300.0)),
+       xs=arrays(np.float64, (3, 3), elements=st.floats(0.05, 1.2)),
+       signs=arrays(np.bool_, (3, 3)), axes=arrays(np.bool_, (3, 3)),
+       r_push=arrays(np.float64, 3, elements=st.sampled_from([0.0, 7.0])))
+def test_tracking_yields_to_an_acting_barrier_and_only_then(f_t, xs, signs, axes, r_push):
+    xs = np.where(signs, xs, -xs)
+    keep_acts = r_push > 0.0
+    axes = axes & ~keep_acts[:, None]      # the box walls and the cylinder are far apart
+    box, keep = _yield_case(f_t, xs, axes, r_push)
+    f = saturation.yield_to_safety(f_t, box, keep)
+    # along every acting push the tracking force no longer pulls the other way
+    assert np.all(np.where(axes, box * f, 0.0) >= 0.0)
+    n = keep / np.maximum(np.linalg.norm(keep, axis=-1, keepdims=True), 1e-300)
+    assert np.all(np.einsum('ni,ni->n', n, f) >= -1e-9 * (1.0 + np.abs(f_t).sum(axis=-1)))
+    # untouched where nothing acts, and where the tracking force did not oppose
+    idle = ~axes.any(axis=-1) & ~keep_acts
+    assert np.array_equal(f[idle], f_t[idle])
+    agrees = np.all(np.where(axes, box * f_t >= 0.0, True), axis=-1) & (
+        ~keep_acts | (np.einsum('ni,ni->n', n, f_t) >= 0.0))
+    assert np.array_equal(f[agrees], f_t[agrees])
+    # and it is the smallest change that does it: no admissible force is closer (random
+    # admissible candidates around f_t, an independent check of the closed form)
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        cand = f_t[k] + rng.normal(scale=50.0, size=(400, 3))
+        ok = np.all(np.where(axes[k], box[k] * cand >= 0.0, True), axis=-1)
+        if keep_acts[k]:
+            ok &= cand @ n[k] >= 0.0
+        if ok.any():
+            best = np.min(np.linalg.norm(cand[ok] - f_t[k], axis=-1))
+            assert np.linalg.norm(f[k] - f_t[k]) <= best + 1e-9
+
+
+def test_no_barrier_acting_leaves_tracking_alone():
+    f_t = np.array([[10.0, -20.0, 30.0]])
+    zero = np.zeros((1, 3))
+    assert np.array_equal(saturation.yield_to_safety(f_t, zero, zero), f_t)
+    assert np.array_equal(saturation.yield_to_safety(f_t, zero, None), f_t)

@@ -97,6 +97,9 @@ def test_bad_models_name_what_is_wrong():
         make_kinematics('urdf', base_frame='a', tip_frame='b')
     with pytest.raises(ParameterError, match='cannot find'):
         resolve_urdf_path('package://no_such_package/robot.urdf')
+    # example-robot-data is no rosdep key (not released into Jazzy): the error says how to get it
+    with pytest.raises(ParameterError, match='pip install example-robot-data'):
+        resolve_urdf_path('package://example-robot-data/robots/no_such_robot.urdf')
     with pytest.raises(ParameterError, match='robot must be one of'):
         make_kinematics('scara')
 

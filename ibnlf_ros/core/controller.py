@@ -127,7 +127,7 @@ class ControllerParams:
     p_hat_initial: np.ndarray = field(default_factory=lambda: np.full(3, 0.1))
     weight_initial: float = 0.0
     max_adaptation_dt: float = 0.01  # a longer gap is capped to this [s]
-    safety_mass: float = 2.5         # bound on the task-space mass the brake plans with [kg]
+    safety_mass: float = 5.5         # bound on the task-space mass the brake plans with [kg]
     nn: RBFParams = field(default_factory=RBFParams)
     box_center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # c [m]
     # the null space of a redundant arm (n > 3 joints); unused for n = 3
@@ -376,11 +376,13 @@ class IblfController:
                 x_abs=x[0].tolist() if self._centred else None):
             pick = over = np.zeros(1, dtype=bool)      # one robot, nothing binds: the paper's
         else:
-            brake = saturation.brake_force(xr, dx, kc, *self._brake)
+            box = saturation.brake_force(xr, dx, kc, *self._brake)
             if self._rrp:
-                brake = brake + saturation.keep_out_force(x, dx, *self._keep_out)
+                keep = saturation.keep_out_force(x, dx, *self._keep_out)
+                brake = box + keep
                 spin = saturation.spin_brake(dq, _REVOLUTE, self._spin)
             else:
+                brake, keep = box, None
                 spin = np.zeros_like(dq)
             over = (np.abs(tau_raw) > lim).any(axis=-1)
             braking = (brake != 0.0).any(axis=-1) | (spin != 0.0).any(axis=-1)
@@ -388,7 +390,8 @@ class IblfController:
         if pick.any() or any_violation:
             f_s = brake - phi
             tau_s = (f_s[:, None, :] @ J)[:, 0, :] + spin
-            tau_t = ((tau_x + phi)[:, None, :] @ J)[:, 0, :] + tau_ns
+            f_t = saturation.yield_to_safety(tau_x + phi, box, keep)
+            tau_t = (f_t[:, None, :] @ J)[:, 0, :] + tau_ns
             tau_a, sigma, shortfall = saturation.allocate(tau_s, tau_t, lim)
             tau_raw = np.where(pick[:, None], tau_a, tau_raw)
             shortfall = np.where((pick | violation)[:, None], shortfall, 0.0)

@@ -150,9 +150,11 @@ def resolve_urdf_path(path: str) -> Path:
     for c in cands:
         if c.is_file():
             return c
+    hint = ('; it is not a ROS Jazzy package: pip install example-robot-data==6.0.0'
+            if name == 'example-robot-data' else '')
     raise ParameterError(f'robot_description_file: cannot find {path!r} (looked in the share '
                          f'directories of {name!r}: this package, the cmeel prefix of the '
-                         'Python path, AMENT_PREFIX_PATH)')
+                         f'Python path, AMENT_PREFIX_PATH){hint}')
 
 
 def read_urdf(robot_description: str = '', robot_description_file: str = '') -> str:

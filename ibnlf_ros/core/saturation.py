@@ -27,9 +27,9 @@ import numpy as np
 from .errors import ParameterError
 
 __all__ = ['any_active_one', 'brake_parameters', 'keep_out_parameters', 'brake_force',
-           'keep_out_force', 'allocate', 'push_back', 'braking_speed', 'spin_brake',
-           'spin_speed', 'BRAKE_MARGIN', 'BRAKE_TIME', 'ZONE', 'WALL_LEVER', 'KEEP_OUT',
-           'KEEP_OUT_ZONE', 'SPIN_SPEED', 'SPIN_GAIN']
+           'keep_out_force', 'yield_to_safety', 'allocate', 'push_back', 'braking_speed',
+           'spin_brake', 'spin_speed', 'BRAKE_MARGIN', 'BRAKE_TIME', 'ZONE', 'WALL_LEVER',
+           'KEEP_OUT', 'KEEP_OUT_ZONE', 'SPIN_SPEED', 'SPIN_GAIN']
 
 BRAKE_MARGIN = 0.2    # share of the smallest effort limit the brake plans to decelerate with
 BRAKE_TIME = 0.025    # [s] time constant of the brake on the excess approach speed
@@ -173,6 +173,32 @@ def any_active_one(x, dx, dq, tau, kc, limit, brake, keep_out, spin, x_abs=None)
     if spin is not None and (abs(dq[0]) > spin or abs(dq[1]) > spin):
         return True
     return any(abs(t) > lim for t, lim in zip(tau, limit))
+
+
+def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
+    """The tracking force without its components against a barrier that is acting.
+
+    ``box`` (N, 3) is the box's brake force (``brake_force``: nonzero on an axis where the
+    brake or the wall acts, with the sign it pushes), ``keep`` (N, 3) the keep-out force
+    (``keep_out_force``: along the outward normal n where it acts) or None. On a braked axis
+    a tracking component pushing the other way is dropped; against the keep-out wall the
+    inward radial component min(n . f_t, 0) n is removed. So the task force realised,
+    f_s + sigma f_t, never has less along a barrier's push than the barrier asked for: the
+    projection form of a safety filter (a CBF-QP with one active constraint has this closed
+    form; Ames et al., IEEE TAC 2017). Without it the tracking law, whose NN has not yet
+    learned a load, can cancel the brake on the joint that serves it: the safety study saw
+    the prismatic joint pulled through the keep-out cylinder (seed 1, runs 279, 582, 924).
+    Where no barrier acts, f_t is returned unchanged.
+    """
+    f = np.where((box != 0.0) & (box * f_t < 0.0), 0.0, f_t)
+    if keep is not None:
+        kn = np.sqrt(np.einsum('ni,ni->n', keep, keep))
+        acting = kn > 0.0
+        if acting.any():
+            n = keep / np.where(acting, kn, 1.0)[:, None]
+            c = np.einsum('ni,ni->n', n, f)
+            f = f - np.where(acting & (c < 0.0), c, 0.0)[:, None] * n
+    return f
 
 
 def allocate(tau_s: np.ndarray, tau_t: np.ndarray, limit: np.ndarray):

@@ -63,8 +63,9 @@ CONTROLLER_SCHEMA = (
           strict=False),
     _P('weight_initial', 'double', 0.0, 'Initial value of every NN weight, used at reset',
        min=-1e6, max=1e6),
-    _P('safety_mass', 'double', 2.5, 'Bound on the task-space mass (arm + payload) the '
-       'safety brake plans with: braking from v stops within v^2 / (2 a), a = 0.2 min '
+    _P('safety_mass', 'double', 5.5, 'Bound on the task-space mass (arm + payload) the '
+       'safety brake plans with (5.5 bounds the RRP arm with a 1 kg payload outside its '
+       'keep-out cylinder: 5.07): braking from v stops within v^2 / (2 a), a = 0.2 min '
        'effort_limit / safety_mass', 'kg', min=0.0, min_exclusive=True, max=1e6),
     _P('max_adaptation_dt', 'double', 0.01,
        'A longer gap between states is capped to this in the adaptation step', 's', min=0.0,

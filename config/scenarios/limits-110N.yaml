@@ -1,0 +1,50 @@
+# Scenario "limits-110N": the paper's task (paper.yaml) with actuator limits of 100 per joint
+# and a constant 110 N outward disturbance on the prismatic joint 3 from t = 1 s (issue 11).
+# Beyond the static limit (110 N > 100 N on joint 3): no controller within these limits can
+# hold the arm, the box is lost for certain. The controller pushes back at the limit and
+# reports the shortfall; `simulate` and `demo` print LEFT THE BOX and exit with status 4.
+/**:
+  ros__parameters:
+    scenario: 'limits-110N'
+    duration: 10.0                      # T [s] (SPEC section 4)
+ibnlf_controller:
+  ros__parameters:
+    kc: [0.25, 1.3, 1.3]                # constraint half-widths [m], (36)
+    kz: [5.0, 5.0, 5.0]                 # kappa_z1..3 = 5 (section 4)
+    kw: [100.0, 10.0, 10.0]             # K_w = diag(100, 10, 10) (section 4)
+    gamma: [100.0, 100.0, 100.0]        # Gamma_1..3 = 100 (section 4)
+    sigma: [1.0, 1.0, 1.0]              # sigma_1..3 = 1 (section 4)
+    sigma_p: [0.1, 0.1, 0.1]            # SPEC: not given by the paper
+    delta: [0.1, 0.1, 0.1]              # SPEC: not given by the paper [m/s]
+    p_hat_initial: [0.1, 0.1, 0.1]      # SPEC: p_hat(0) > 0 required by (23), value not given
+    weight_initial: 0.0                 # W_hat(0) = 0 (section 4)
+    effort_limit: [100.0, 100.0, 100.0]  # actuator limits [N m, N m, N]
+    nn:
+      nodes: 512                        # 2^9 nodes (section 4)
+      centers: 'literal'                # all centres mu_j = 0.0 (section 4)
+      width: 25.0                       # eta^2 = 25 (section 4)
+      input_scale: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # unscaled Z
+plant:
+  ros__parameters:
+    masses: [1.0, 0.85, 1.0]            # m1, m2, m3 [kg] (SPEC section 3)
+    l1: 0.3                             # [m] (SPEC section 3)
+    l2: 0.4                             # [m] (SPEC section 3)
+    gravity: 9.8                        # [m/s^2] along -x1 (SPEC section 3)
+    friction_viscous: 2.0               # f_v (SPEC section 3)
+    friction_coulomb: 1.5               # f_c (SPEC section 3)
+    friction_epsilon: 0.01              # eps_c (SPEC section 3)
+    initial_space: 'task'
+    initial_position: [0.21, 0.64, 0.84]  # x(0) (section 4)
+    initial_velocity: [0.0, 0.0, 0.0]   # the paper's second "x = [0, 0, 0]" is dx(0) (SPEC)
+    dt: 0.001                           # controller sample 1 ms (SPEC section 4)
+    substeps: 4                         # RK4 substeps per sample (SPEC section 4)
+    effort_limit: [100.0, 100.0, 100.0]  # actuator limits [N m, N m, N]
+    disturbance: [0.0, 0.0, 110.0]      # additive joint disturbance [N m, N m, N]
+    disturbance_start: 1.0              # [s]
+reference:
+  ros__parameters:
+    type: 'sinusoid'                    # x_d = [0.2, -cos(pi t), sin(pi t)] (35)
+    offset: [0.2, 0.0, 0.0]             # x_d1 = 0.2 (35)
+    sin_amplitude: [0.0, 0.0, 1.0]      # x_d3 = sin(pi t) (35)
+    cos_amplitude: [0.0, -1.0, 0.0]     # x_d2 = -cos(pi t) (35)
+    omega: [3.141592653589793, 3.141592653589793, 3.141592653589793]  # pi [rad/s]
