@@ -37,7 +37,9 @@ push back and the NN's position inputs see x - c and x_d - c (c = 0 is the paper
 Actuator limits (``saturation``; SPEC section 8, issue 11). The paper's law assumes unlimited
 effort. Here the command is split into a safety part tau_s = J^T (-phi + brake) and the
 tracking rest tau_t; tau_s is realised exactly while it fits the per-joint limits L_j and
-tracking is shortened along its own direction by the largest factor the limits allow. The
+tracking is shortened along its own direction by the largest factor the limits allow; while
+a brake acts, tracking first loses its components against that brake (``yield_to_safety``:
+the untrained tracking law could otherwise cancel the brake). The
 brake is a closed-form safety filter for the box: a square-root barrier on the approach speed,
 v_i <= sqrt(2 a (kc_i - |x_i|)) with a = 0.2 min_j L_j / safety_mass (Fisher and Annaswamy,
 arXiv:2409.19352, for integrators under input saturation), plus a stiff wall in the last 5 %
@@ -53,7 +55,9 @@ adaptive NN control under saturation), and restarts by itself.
 Feasibility condition (what zero violations is promised for, and checked by the ``safety``
 study): for every joint, |d_j| + max over the box |G_j(q)| <= 0.8 L_j (d the external
 disturbance, G gravity with the payload; the other 20 % decelerate the arm), a payload that
-keeps the task-space mass below ``safety_mass``, an initial state at rest inside 0.9 kc and
+keeps the task-space mass below ``safety_mass`` (default 5.5 kg: the RRP arm's largest
+task-space mass with 1 kg outside the keep-out cylinder is 5.07 kg), an initial state at
+rest inside 0.9 kc and
 outside the keep-out cylinder with its wall (r >= 1.5 l1), and a reference inside the box.
 Outside it a violation can be unavoidable; then ``StepDiagnostics.shortfall`` (per joint,
 >= 0) says how much more effort the safety part asked for than the limit allowed, and

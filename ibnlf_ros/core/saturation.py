@@ -4,7 +4,8 @@ The iBLF law of the paper assumes unlimited effort. Under limits L_j the command
 
 - the safety part tau_s = J^T f_s, with f_s = -phi (18) plus a braking term (``brake_force``)
   that starts pushing back early enough for bounded effort to stop the arm inside the box;
-- the tracking part tau_t = J^T (tau_x + phi), everything else of (20).
+- the tracking part tau_t = J^T f_t, f_t = tau_x + phi, everything else of (20), without its
+  components against a brake that acts (``yield_to_safety``).
 
 ``allocate`` gives tau_s its full value whenever it fits inside the limits and scales tau_t by
 the largest sigma in [0, 1] that keeps every joint inside its limit, so the task force realised
