@@ -97,9 +97,9 @@ class PlantConfig:
             return RRPDynamics(self.dynamics, extra)
         from .urdf_dynamics import UrdfDynamics
         v = self.values
-        if payloads is not None and np.any(np.asarray(payloads) != np.ravel(payloads)[0]):
-            raise ParameterError('model urdf takes one payload for every run, not one a run')
-        extra = payload_extra + (0.0 if payloads is None else float(np.ravel(payloads)[0]))
+        # per-run payloads (Monte Carlo): UrdfDynamics keeps one Pinocchio model per run
+        extra = payload_extra + (0.0 if payloads is None
+                                 else np.asarray(payloads, dtype=float).reshape(-1))
         return UrdfDynamics(self.urdf, self.joints, v['tip_frame'], gravity=float(v['gravity']),
                             payload=float(v['payload']) + extra,
                             mass_scale=float(v['mass_scale']),

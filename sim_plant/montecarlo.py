@@ -3,6 +3,13 @@
 Each run draws a reachable initial position inside the constraint box and a payload; the
 controller and the plant step all N at once. ``montecarlo SCENARIO --runs N --out DIR``
 writes DIR/runs.csv (one row per run) and DIR/summary.json.
+
+Initial states, at rest: for the RRP arm x uniform in fill kc and q by its inverse kinematics
+(unchanged draws); for a URDF model x uniform in box_center + fill kc and q by a damped
+least-squares IK from the scenario's initial configuration perturbed by U(-0.3, 0.3) rad per
+joint, kept when it converged, lies inside the joint limits (``kin.position_limits``, 0.05 rad
+clear of each) and is well conditioned (smallest singular value of the 3 x n position
+Jacobian >= ``SIGMA_MIN`` = 0.05 m/rad; the controller damps its null space below 0.03).
 """
 
 from __future__ import annotations
@@ -23,15 +30,24 @@ from ibnlf_ros.scenario import Scenario, load_scenario
 from .config import PlantConfig
 from .simulate import _progress_printer, simulate_batch
 
-__all__ = ['sample_initial_states', 'run_montecarlo', 'main']
+__all__ = ['sample_initial_states', 'sample_urdf_configurations', 'SIGMA_MIN', 'run_montecarlo',
+           'main']
+
+SIGMA_MIN = 0.05          # [m/rad] smallest singular value of J a URDF draw must have
+LIMIT_MARGIN = 0.05       # [rad or m] a URDF draw stays this far inside each joint limit
+SEED_SPREAD = 0.3         # [rad] the IK starts from q(0) + U(-this, this) per joint
 
 
 def sample_initial_states(sc: Scenario, n: int, seed: int = 0, fill: float = 0.9,
                           max_payload: float = 0.5):
-    """(q0 (n, 3), payloads (n,), x0 (n, 3)): positions uniform in fill * kc, reachable."""
+    """(q0 (n, joints), payloads (n,), x0 (n, 3)): positions uniform in fill * kc about
+    box_center, reachable, at rest. See the module docstring for the URDF draws."""
     rng = np.random.default_rng(seed)
     kc = sc.controller_params.kc
     cfg = PlantConfig(sc.plant)
+    if cfg.model != 'rrp' or sc.controller['robot'] != 'rrp':
+        q0, x0 = sample_urdf_configurations(sc, n, rng, fill)
+        return q0, rng.uniform(0.0, max_payload, n), x0
     kin = RRPKinematics(cfg.dynamics.l1)
     out = []
     while len(out) < n:
@@ -42,6 +58,63 @@ def sample_initial_states(sc: Scenario, n: int, seed: int = 0, fill: float = 0.9
         out.append(x)
     x0 = np.array(out)
     return kin.ik(x0), rng.uniform(0.0, max_payload, n), x0
+
+
+def _limits(sc: Scenario, kin) -> tuple[np.ndarray, np.ndarray]:
+    if kin.position_limits is None:
+        raise ScenarioError(f'scenario {sc.name}: the model gives no position limit for every '
+                            f'joint of {list(kin.joint_names)}; the initial states are drawn '
+                            'inside them (give each joint <limit lower upper> in the URDF)')
+    lo, hi = (np.asarray(v, dtype=float) for v in kin.position_limits)
+    m = np.minimum(LIMIT_MARGIN, 0.25 * (hi - lo))
+    return lo + m, hi - m
+
+
+def _ik(kin, q, x_target, iters: int = 60, lam: float = 1e-3, lo=None, hi=None):
+    """Damped least squares towards x_target from q (both batched); (q, residual [m])."""
+    for _ in range(iters):
+        x, J = kin.fk_jacobian(q)
+        e = x_target - x
+        JJt = J @ np.swapaxes(J, -1, -2) + lam * np.eye(3)
+        step = (np.swapaxes(J, -1, -2) @ np.linalg.solve(JJt, e[..., None]))[..., 0]
+        q = np.clip(q + step, lo, hi)
+    x = kin.fk(q)
+    return q, np.linalg.norm(x - x_target, axis=-1)
+
+
+def sample_urdf_configurations(sc: Scenario, n: int, rng, fill: float = 0.9,
+                               batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """(q (n, joints), x = fk(q) (n, 3)): x uniform in box_center + fill kc, q by IK from
+    the scenario's q(0) perturbed, within the limits, sigma_min(J) >= SIGMA_MIN."""
+    kin = sc.kinematics
+    p = sc.controller_params
+    c, kc = p.box_center, p.kc
+    lo, hi = _limits(sc, kin)
+    q_init = np.asarray(PlantConfig(sc.plant).initial_state()[0], dtype=float)
+    if q_init.shape != (kin.n,):
+        raise ScenarioError(f'scenario {sc.name}: initial_position has {q_init.size} entries, '
+                            f'expected one per joint ({kin.n})')
+    qs, xs = [], []
+    tries = 0
+    while len(qs) < n:
+        tries += batch
+        if tries > 200 * max(n, batch):
+            raise ScenarioError(
+                f'scenario {sc.name}: found {len(qs)} of {n} initial configurations with the '
+                f'tip inside box_center + {fill:g} kc, within the joint limits and sigma_min(J)'
+                f' >= {SIGMA_MIN:g} m/rad in {tries} tries; expected a box the arm reaches '
+                f'around q(0) = {q_init.tolist()}')
+        x_t = rng.uniform(c - fill * kc, c + fill * kc, (batch, 3))
+        q = np.clip(q_init + rng.uniform(-SEED_SPREAD, SEED_SPREAD, (batch, kin.n)), lo, hi)
+        q, res = _ik(kin, q, x_t, lo=lo, hi=hi)
+        sv = np.linalg.svd(kin.jacobian(q), compute_uv=False)[:, -1]
+        ok = (res < 1e-6) & (sv >= SIGMA_MIN)
+        for i in np.flatnonzero(ok):
+            if len(qs) < n:
+                qs.append(q[i])
+                xs.append(x_t[i])
+    q = np.array(qs)
+    return q, kin.fk(q)
 
 
 def run_montecarlo(sc: Scenario, n: int, seed: int = 0, max_payload: float = 0.5,
@@ -79,11 +152,6 @@ def main(argv=None) -> int:
         sc = load_scenario(a.scenario, a.duration)
     except ScenarioError as exc:
         print(f'montecarlo: {exc}', file=sys.stderr)
-        return 2
-    if sc.controller['robot'] != 'rrp' or sc.plant.get('model', 'rrp') != 'rrp':
-        print(f'montecarlo: scenario {sc.name} is not the rrp model: the Monte Carlo draws '
-              'initial states through the RRP arm\'s inverse kinematics, which a URDF model '
-              'does not have (not supported yet)', file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     r = run_montecarlo(sc, a.runs, a.seed, a.max_payload,

@@ -12,6 +12,7 @@ DIR/run.npz, and prints the metrics table. It exits with status 4 when the run l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,26 @@ def _progress_printer(stream, total_s: float):
 EXIT_LEFT_THE_BOX = 4      # simulate's (and demo's) exit status when a run violated the box
 
 
+class _Centred:
+    """A model's kinematics seen from box_center c: fk(q) - c, the same Jacobian."""
+
+    def __init__(self, kin, center) -> None:
+        self._kin, self._c = kin, np.asarray(center, dtype=float)
+
+    def __getattr__(self, name):
+        return getattr(self._kin, name)
+
+    def fk(self, q):
+        return self._kin.fk(q) - self._c
+
+    def jacobian(self, q):
+        return self._kin.jacobian(q)
+
+    def fk_jacobian(self, q):
+        x, J = self._kin.fk_jacobian(q)
+        return x - self._c, J
+
+
 def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | None = None,
                    progress=None, record: bool = True, disturbance=None, drop_every: int = 0,
                    delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
@@ -82,10 +103,11 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
                             f'{list(kin.joint_names)}, the plant\'s {arm.q.shape[-1]}')
     nj = kin.n
     center = params.box_center
-    if law != 'iblf' and bool(np.any(center != 0.0)):
-        raise ScenarioError(f'{sc.path}: law {law!r} knows only a box centred at the origin, '
-                            f'got box_center {center.tolist()}')
-    ctrl = make_law(law, params, kin, batch=n, dynamics=arm.dyn)
+    # a baseline knows only a box centred at the origin: it sees x - c and x_d - c (as the
+    # iBLF does inside), which is the same law about box_center
+    shift = law != 'iblf' and bool(np.any(center != 0.0))
+    ctrl = make_law(law, params, _Centred(kin, center) if shift else kin, batch=n,
+                    dynamics=arm.dyn)
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
@@ -141,12 +163,15 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         xd, dxd, ddxd = ref.sample(t_meas * 1e-9)
         dt = 0.0 if t_prev is None else (t_meas - t_prev) * 1e-9
         t_prev = t_meas
+        xl = xd - center if shift else xd
         if timing:
             t0 = time.perf_counter()
-            tau, d = ctrl.step(q, dq, xd, dxd, ddxd, dt)
+            tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
             summary['step_seconds'][k] = time.perf_counter() - t0
         else:
-            tau, d = ctrl.step(q, dq, xd, dxd, ddxd, dt)
+            tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
+        if shift:
+            d = dataclasses.replace(d, x=d.x + center)
         x_true = kin.fk(arm.q)
         ratio = np.abs(x_true - center) / params.kc                 # the true position, at t_k
         nz2 = np.sum(d.z * d.z, axis=-1)

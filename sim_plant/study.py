@@ -14,7 +14,13 @@ and gets the very same numbers back.
 
 References (``--reference``): ``scenario`` (the file's), ``graze`` (the scenario's sinusoid
 stretched until it passes within 3 % of the bound on every axis) or ``waypoints`` (a
-rest-to-rest tour of the corners of a square at 0.7 kc in the (x2, x3) plane).
+rest-to-rest tour of the corners of a square at 0.7 kc in the (x2, x3) plane), both about
+box_center.
+
+A URDF scenario (e.g. ``panda``) runs every law on the URDF plant (Pinocchio, a payload per
+run), under its own effort limits unless ``--limit`` is given; ``pd`` and ``ctc`` get the
+plant's model, payloads included, and the model-free laws see x - box_center. The compiled
+engine (``--compiled``) is RRP only and is refused for it.
 
 Writes DIR/table.md, DIR/summary.json, DIR/runs.csv (one row per law and run) and
 DIR/figure.png (boxplots of RMS |z| and of the minimum barrier margin, the violation rate per
@@ -40,7 +46,7 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 
 from .config import PlantConfig
-from .safety import _disturbance, draw_feasible, with_limits
+from .safety import DEFAULT_LIMIT, _disturbance, draw_feasible, is_rrp, with_limits
 from .simulate import simulate_batch
 
 __all__ = ['StudySpec', 'REFERENCES', 'ENGINES', 'study_scenario', 'run_chunk', 'run_study',
@@ -94,21 +100,24 @@ class StudySpec:
 def _reference(sc: Scenario, kind: str) -> dict:
     ref = dict(sc.reference)
     kc = sc.controller_params.kc
+    center = sc.controller_params.box_center
     if kind == 'graze':
         if ref['type'] != 'sinusoid':
             raise ScenarioError(f'--reference graze stretches a sinusoid; the scenario has '
                                 f'{ref["type"]!r}')
-        off = np.array(ref['offset'], dtype=float)
+        off = np.array(ref['offset'], dtype=float) - center
         amp = np.hypot(ref['sin_amplitude'], ref['cos_amplitude'])
-        # the peak |offset| + amp goes to GRAZE kc: stretch the amplitude, or move the offset
+        # the peak |offset - c| + amp goes to GRAZE kc: stretch the amplitude, or move the offset
         scale = np.where(amp > 0, (GRAZE * kc - np.abs(off)) / np.where(amp > 0, amp, 1), 1)
         ref['sin_amplitude'] = (np.array(ref['sin_amplitude']) * scale).tolist()
         ref['cos_amplitude'] = (np.array(ref['cos_amplitude']) * scale).tolist()
-        ref['offset'] = np.where(amp > 0, off, np.sign(off + (off == 0)) * GRAZE * kc).tolist()
+        ref['offset'] = (center + np.where(amp > 0, off, np.sign(off + (off == 0)) * GRAZE
+                                           * kc)).tolist()
     elif kind == 'waypoints':
         c = 0.7 * kc
-        corners = [[0.0, c[1], c[2]], [0.0, -c[1], c[2]], [0.0, -c[1], -c[2]],
-                   [0.0, c[1], -c[2]]]
+        corners = [(center + v).tolist() for v in
+                   ([0.0, c[1], c[2]], [0.0, -c[1], c[2]], [0.0, -c[1], -c[2]],
+                    [0.0, c[1], -c[2]])]
         n = int(math.ceil(sc.duration / 1.5)) + 2
         pts = [corners[i % 4] for i in range(n)]
         ref = dict(ref, type='waypoints', waypoint_times=[1.5 * i for i in range(n)],
@@ -119,11 +128,17 @@ def _reference(sc: Scenario, kind: str) -> dict:
 def study_scenario(spec: StudySpec) -> Scenario:
     """The scenario of the study: limits, noise and reference applied (noise seed per chunk)."""
     base = load_scenario(spec.scenario, spec.duration)
+    if spec.compiled and not is_rrp(base):
+        raise ScenarioError(f'--compiled: the compiled engine (sim_plant.fast) simulates the '
+                            f'RRP arm only; scenario {base.name} has the model '
+                            f'{base.plant.get("model", "rrp")!r} (robot '
+                            f'{base.controller.get("robot", "rrp")!r}): run without --compiled')
     sc = with_limits(base, spec.limit, spec.noise, spec.duration or base.duration, spec.seed)
     sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, sc.plant,
                   _reference(sc, spec.reference))
     from ibnlf_ros.core.reference import check_inside
-    check_inside(sc.make_reference(), sc.controller_params.kc, 0.0, sc.duration)
+    check_inside(sc.make_reference(), sc.controller_params.kc, 0.0, sc.duration,
+                 sc.controller_params.box_center)
     return sc
 
 
@@ -370,8 +385,9 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict
     table = summarise(results)
     with open(out / 'runs.csv', 'w', newline='') as fh:
         w = csv.writer(fh)
-        w.writerow(['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload', 'd_1', 'd_2', 'd_3',
-                    't_on', 't_off', *RUN_KEYS])
+        nj = draws['d'].shape[1]
+        w.writerow(['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
+                    *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', *RUN_KEYS])
         for law, r in results.items():
             for i in range(spec.runs):
                 w.writerow([law, i, draws['kind'][i], *draws['x0'][i].tolist(),
@@ -424,6 +440,7 @@ def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dic
     ax.set_ylabel('share of runs that left the box')
     ax.set_title('(c) violation rate')
     kc = sc.controller_params.kc
+    center = sc.controller_params.box_center
     first = results[laws[0]]
     for i in range(3):
         ax = fig.add_subplot(gs[1, 2 * i:2 * i + 2])
@@ -432,15 +449,16 @@ def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dic
         for k in laws:
             ax.plot(t, results[k]['track_x'][:, i], lw=1, label=k)
         for s in (1, -1):
-            ax.axhline(s * kc[i], color='r', lw=1)
+            ax.axhline(center[i] + s * kc[i], color='r', lw=1)
         ax.set_xlabel('t [s]')
         ax.set_ylabel(f'x{i + 1} [m]')
-        ax.set_title(f'({"def"[i]}) run 0, axis {i + 1}, bounds ±{kc[i]:g}')
+        ax.set_title(f'({"def"[i]}) run 0, axis {i + 1}, bounds {center[i]:g} ± {kc[i]:g}')
         if i == 0:
             ax.legend(fontsize=7, ncol=2, loc='lower right')
+    lim = sc.controller_params.effort_limit
+    lim_s = f'{lim[0]:g}' if np.all(lim == lim[0]) else '/'.join(f'{v:g}' for v in lim)
     fig.suptitle(f'{sc.name}: {spec.runs} runs × {sc.duration:g} s, reference '
-                 f'{spec.reference}, effort_limit {sc.controller_params.effort_limit[0]:g}, '
-                 f'same draws for every law')
+                 f'{spec.reference}, effort_limit {lim_s}, same draws for every law')
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -456,8 +474,9 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--chunk', type=int, default=100, help='runs simulated together (100)')
     ap.add_argument('--duration', type=float, default=None, help='run length [s]')
-    ap.add_argument('--limit', type=float, default=100.0,
-                    help='effort limit on every joint, controller and plant (default 100)')
+    ap.add_argument('--limit', type=float, default=None,
+                    help='effort limit on every joint, controller and plant (default 100 for '
+                         'the RRP arm; a URDF model keeps its own)')
     ap.add_argument('--noise', type=float, nargs=2, default=[1e-4, 1e-3],
                     metavar=('Q_STD', 'DQ_STD'), help='measurement noise (1e-4 1e-3)')
     ap.add_argument('--reference', default='scenario', choices=REFERENCES)
@@ -477,6 +496,8 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     try:
+        if a.limit is None and is_rrp(load_scenario(a.scenario)):
+            a.limit = DEFAULT_LIMIT
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
                          tuple(a.noise), a.reference, a.compiled)
         sc = study_scenario(spec)

@@ -7,6 +7,11 @@ the URDF's ``<dynamics damping friction>``, times ``friction_scale``), gravity `
 ``tip_frame``. Joints outside ``joints`` are locked at their neutral position (a gripper's
 fingers), joints follow the order of ``joints``. Same interface as ``RRPDynamics``:
 arrays with optional leading batch dimensions, q of shape (..., n).
+
+A batch of N robots with a payload each (Monte Carlo): ``payload`` of shape (N,) gives every
+run its own Pinocchio model (one per distinct payload, shared by equal ones), and the batched
+methods take q of shape (N, n), row i on run i's model: a Python loop over Pinocchio per
+robot (``acceleration``: one ``aba`` per robot and call).
 """
 
 from __future__ import annotations
@@ -28,10 +33,11 @@ class UrdfDynamics:
         base = base_frame or tip_frame
         if not tip_frame:
             raise ParameterError('model urdf needs tip_frame (where a payload sits)')
-        payload = float(np.asarray(payload, dtype=float).reshape(-1)[0]) \
-            if np.size(payload) == 1 else None
-        if payload is None:
-            raise ParameterError('model urdf takes one payload for every run, not a batch')
+        pl = np.asarray(payload, dtype=float).reshape(-1)
+        if pl.size == 0 or not np.all(np.isfinite(pl) & (pl >= 0.0)):
+            raise ParameterError(f'payload must be finite and >= 0 [kg], one value or one per '
+                                 f'run, got {np.asarray(payload).tolist()}')
+        payload = float(pl[0])
         model, names = load_pinocchio_model(urdf_xml, base, tip_frame, list(joints) or None)
         if not base_frame and not joints:
             raise ParameterError('model urdf needs joints (the driven joints) or base_frame')
@@ -42,13 +48,22 @@ class UrdfDynamics:
                 I = model.inertias[i]
                 model.inertias[i] = pin.Inertia(I.mass * mass_scale, I.lever,
                                                 I.inertia * mass_scale)
-        self.payload = payload
-        if payload > 0.0:
-            f = model.frames[model.getFrameId(tip_frame)]
-            model.inertias[f.parentJoint] = model.inertias[f.parentJoint] + pin.Inertia(
-                payload, np.array(f.placement.translation), np.zeros((3, 3)))
         model.gravity.linear = np.array([0.0, 0.0, -float(gravity)])
-        self.model, self.data = model, model.createData()
+        self._tip = tip_frame
+        bare = pin.Model(model)
+        self.payload = payload
+        self.model = self._with_payload(bare, payload)
+        self.data = self.model.createData()
+        # per-run payloads: one model (and data) per run, equal payloads sharing one
+        self.payloads = pl if pl.size > 1 else None
+        self._runs = None
+        if self.payloads is not None:
+            cache = {}
+            for m in pl.tolist():
+                if m not in cache:
+                    mm = self._with_payload(bare, m)
+                    cache[m] = (mm, mm.createData())
+            self._runs = [cache[m] for m in pl.tolist()]
         jids = [model.getJointId(j) for j in names]
         self._iq = np.array([model.joints[j].idx_q for j in jids])
         self._iv = np.array([model.joints[j].idx_v for j in jids])
@@ -61,6 +76,20 @@ class UrdfDynamics:
         self._vm = np.zeros(model.nv)
         self._tm = np.zeros(model.nv)
 
+    def _with_payload(self, bare, payload: float):
+        """A copy of ``bare`` with a point mass ``payload`` at the origin of tip_frame."""
+        pin = self._pin
+        model = pin.Model(bare)
+        if payload > 0.0:
+            f = model.frames[model.getFrameId(self._tip)]
+            model.inertias[f.parentJoint] = model.inertias[f.parentJoint] + pin.Inertia(
+                payload, np.array(f.placement.translation), np.zeros((3, 3)))
+        return model
+
+    def _model_of(self, i: int):
+        """(model, data) of batch row i: the run's own with per-run payloads."""
+        return (self.model, self.data) if self._runs is None else self._runs[i]
+
     # -- one configuration in the model's order -------------------------------------------
     def _set(self, q, dq=None):
         self._qm[self._iq] = q
@@ -69,28 +98,38 @@ class UrdfDynamics:
         return self._qm, self._vm
 
     def _each(self, fn, *arrays, shape_out):
-        """Apply ``fn`` to every configuration of a batch; arrays (..., n)."""
+        """Apply ``fn(model, data, *row)`` to every configuration of a batch; arrays (..., n).
+
+        With per-run payloads the batch must be (N, n), one row per run (or (n,) for N = 1).
+        """
         a0 = np.asarray(arrays[0], dtype=float)
         flat = [np.asarray(a, dtype=float).reshape(-1, self.n) for a in arrays]
-        out = np.stack([fn(*row) for row in zip(*flat)])
+        if self._runs is not None and (a0.ndim != 2 or a0.shape[0] != len(self._runs)):
+            raise ParameterError(f'this model has {len(self._runs)} runs, one payload each: q '
+                                 f'must have shape ({len(self._runs)}, {self.n}), got '
+                                 f'{a0.shape}')
+        out = np.stack([fn(*self._model_of(i), *row) for i, row in enumerate(zip(*flat))])
         return out.reshape(a0.shape[:-1] + shape_out)
 
     def friction(self, dq):
         dq = np.asarray(dq, dtype=float)
         return self.fv * dq + self.fc * np.tanh(dq / self.eps)
 
-    def _acc_one(self, q, dq, tau):
+    def _acc_one(self, model, data, q, dq, tau):
         qm, vm = self._set(q, dq)
         self._tm[self._iv] = tau - (self.fv * dq + self.fc * np.tanh(dq / self.eps))
-        a = self._pin.aba(self.model, self.data, qm, vm, self._tm)
+        a = self._pin.aba(model, data, qm, vm, self._tm)
         return np.array(a)[self._iv]
 
     def acceleration(self, q, dq, tau):
         """qdd by ABA: M qdd = tau - C qd - G - F."""
         q = np.asarray(q, dtype=float)
-        if q.ndim == 1:
-            return self._acc_one(q, np.asarray(dq, dtype=float), np.asarray(tau, dtype=float))
-        return self._each(self._acc_one, q, dq, tau, shape_out=(self.n,))
+        if q.ndim == 1 and self._runs is None:
+            return self._acc_one(self.model, self.data, q, np.asarray(dq, dtype=float),
+                                 np.asarray(tau, dtype=float))
+        shape = np.broadcast_shapes(q.shape, np.shape(dq), np.shape(tau))
+        return self._each(self._acc_one, np.broadcast_to(q, shape), np.broadcast_to(dq, shape),
+                          np.broadcast_to(tau, shape), shape_out=(self.n,))
 
     def _perm(self, A):
         return A[np.ix_(self._iv, self._iv)]
@@ -98,8 +137,8 @@ class UrdfDynamics:
     def inertia(self, q):
         pin = self._pin
 
-        def one(qi):
-            M = np.array(pin.crba(self.model, self.data, self._set(qi)[0]))
+        def one(model, data, qi):
+            M = np.array(pin.crba(model, data, self._set(qi)[0]))
             M = np.triu(M) + np.triu(M, 1).T          # crba fills the upper triangle
             return self._perm(M)
         return self._each(one, q, shape_out=(self.n, self.n))
@@ -107,21 +146,20 @@ class UrdfDynamics:
     def coriolis(self, q, dq):
         pin = self._pin
 
-        def one(qi, dqi):
+        def one(model, data, qi, dqi):
             qm, vm = self._set(qi, dqi)
-            return self._perm(np.array(pin.computeCoriolisMatrix(self.model, self.data, qm,
-                                                                 vm)))
+            return self._perm(np.array(pin.computeCoriolisMatrix(model, data, qm, vm)))
         return self._each(one, q, dq, shape_out=(self.n, self.n))
 
     def gravity(self, q):
         pin = self._pin
-        return self._each(lambda qi: np.array(pin.computeGeneralizedGravity(
-            self.model, self.data, self._set(qi)[0]))[self._iv], q, shape_out=(self.n,))
+        return self._each(lambda m, d, qi: np.array(pin.computeGeneralizedGravity(
+            m, d, self._set(qi)[0]))[self._iv], q, shape_out=(self.n,))
 
     def potential_energy(self, q):
         pin = self._pin
-        return self._each(lambda qi: np.array([pin.computePotentialEnergy(
-            self.model, self.data, self._set(qi)[0])]), q, shape_out=())
+        return self._each(lambda m, d, qi: np.array([pin.computePotentialEnergy(
+            m, d, self._set(qi)[0])]), q, shape_out=())
 
     def energy(self, q, dq):
         M = self.inertia(q)
