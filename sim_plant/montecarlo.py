@@ -125,7 +125,7 @@ def run_montecarlo(sc: Scenario, n: int, seed: int = 0, max_payload: float = 0.5
     t = log['t']
     late = t >= t[-1] - 4.0
     z = log['z']
-    ratio = np.abs(log['x']) / kc
+    ratio = np.abs(log['x'] - log['box_center']) / kc
     return {
         'x0': x0, 'payload': payloads,
         'violations': np.count_nonzero(np.any(ratio >= 1.0, axis=2), axis=0),
