@@ -337,7 +337,7 @@ def _figure(path: Path, sc, study, sweep, summary) -> None:
     for kind, mk in (('constant', 'o'), ('step', '^')):
         m = draws['kind'] == kind
         ax.scatter(ratio[m], worst[m], s=9, marker=mk, alpha=0.6, label=f'{kind} disturbance')
-    ax.axhline(1.0, color='r', lw=1, label='the bound |x_i| = kc_i')
+    ax.axhline(1.0, color='r', lw=1, label='the bound |x_i - c_i| = kc_i')
     ax.axvline(FEASIBLE_FRACTION, color='k', ls='--', lw=1, label='feasibility bound 0.8')
     f = summary['feasible']
     ax.set_title(f'(a) feasible set: {f["runs"]} runs, {f["runs_with_violations"]} left the box')
@@ -361,6 +361,10 @@ def _figure(path: Path, sc, study, sweep, summary) -> None:
         ax.set_ylabel('violation rate')
         ax.set_title(f'(b) beyond the bound: {tab[0]["runs"]} runs per level')
         ax.legend(loc='upper left', fontsize=8)
+    else:
+        ax.axis('off')
+        ax.text(0.5, 0.5, '(b) the sweep beyond the bound was skipped (--no-sweep)',
+                ha='center', va='center', transform=ax.transAxes)
     fig.suptitle(f'{sc.name} with effort_limit {summary["effort_limit"]}, '
                  f'{summary["duration"]:g} s runs')
     fig.tight_layout()
