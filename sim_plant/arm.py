@@ -3,6 +3,11 @@
 ``SimulatedArm`` owns the true state, the measurement noise stream and the uncertainty knobs
 (payload step, disturbance), so that a lockstep ROS run and an offline run integrate the very
 same way. Batched: N arms at once (Monte Carlo), each with its own payload.
+
+``freeze_diverged`` (batches, off by default): a run whose state diverges (non-finite, or
+beyond the plausible range of ``integrator.check_state``) is held at its last plausible
+state from then on and flagged in ``diverged`` (the time in ``diverged_at``), so that one
+unstable run does not end the N - 1 others; off, the divergence raises as for one arm.
 """
 
 from __future__ import annotations
@@ -10,13 +15,14 @@ from __future__ import annotations
 import numpy as np
 
 from .config import PlantConfig
-from .integrator import check_state, rk4_hold
+from .integrator import _DQ_LIMIT, _Q_LIMIT, check_state, rk4_hold
 
 __all__ = ['SimulatedArm']
 
 
 class SimulatedArm:
-    def __init__(self, config: PlantConfig, q0=None, dq0=None, payloads=None) -> None:
+    def __init__(self, config: PlantConfig, q0=None, dq0=None, payloads=None,
+                 freeze_diverged: bool = False) -> None:
         self.config = config
         if q0 is None:
             q0, dq0 = config.initial_state()
@@ -28,6 +34,9 @@ class SimulatedArm:
         self.rng = np.random.default_rng(config.noise_seed)
         self.step_index = 0          # the state is at t = step_index * dt
         self.applied = np.zeros_like(self.q)
+        self.freeze_diverged = bool(freeze_diverged)
+        self.diverged = np.zeros(self.q.shape[:-1], dtype=bool)
+        self.diverged_at = np.full(self.q.shape[:-1], np.nan)
 
     @property
     def t(self) -> float:
@@ -58,6 +67,19 @@ class SimulatedArm:
         if 0.0 <= c.payload_step_time <= self.t and not self._stepped:
             self._stepped = True
             self.dyn = c.make_dynamics(c.payload_step_mass, self._payloads)
+        if self.freeze_diverged:
+            with np.errstate(all='ignore'):
+                q, dq = rk4_hold(self.dyn, self.q, self.dq, tau, c.dt, c.substeps)
+            bad = self.diverged | ~(np.all(np.isfinite(q), -1) & np.all(np.isfinite(dq), -1)
+                                    & np.all(np.abs(q) <= _Q_LIMIT, -1)
+                                    & np.all(np.abs(dq) <= _DQ_LIMIT, -1))
+            self.step_index += 1
+            new = bad & ~self.diverged
+            self.diverged_at = np.where(new, self.t, self.diverged_at)
+            self.diverged = bad
+            self.q = np.where(bad[..., None], self.q, q)
+            self.dq = np.where(bad[..., None], self.dq, dq)
+            return
         self.q, self.dq = rk4_hold(self.dyn, self.q, self.dq, tau, c.dt, c.substeps)
         self.step_index += 1
         check_state(self.t, self.q, self.dq)

@@ -178,7 +178,8 @@ def _chunked(sc, draws, batch, label, progress, **faults) -> dict:
         log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
                              draws['payload'][sl], progress=cb, record=False,
                              disturbance=_disturbance(draws['d'][sl], draws['t_on'][sl],
-                                                      draws['t_off'][sl]), **faults)
+                                                      draws['t_off'][sl]),
+                             freeze_diverged=True, **faults)
         parts.append(log['summary'])
     out = {}
     for key in parts[0]:
@@ -297,7 +298,9 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
                                  f'max over {GRAVITY_SAMPLES} in-box samples x '
                                  f'{GRAVITY_SAFETY:g} + 1e-6'),
         'feasible': {
-            'runs': int(viol.size), 'runs_with_violations': int(np.count_nonzero(viol)),
+            'runs': int(viol.size),
+            'runs_with_violations': int(np.count_nonzero((viol > 0) | res['diverged'])),
+            'runs_diverged': int(np.count_nonzero(res['diverged'])),
             'total_violations': int(np.sum(viol)),
             'worst_abs_x_over_kc': float(np.max(res['max_abs_x_over_kc'])),
             'max_load_ratio': float(np.max(_load_ratio(sc, draws))),
@@ -314,7 +317,9 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
         for lv in np.unique(sd['level']):
             m = sd['level'] == lv
             table.append({'load_ratio': float(lv), 'runs': int(np.count_nonzero(m)),
-                          'violation_rate': float(np.mean(sr['violations'][m] > 0)),
+                          'violation_rate': float(np.mean((sr['violations'][m] > 0)
+                                                          | sr['diverged'][m])),
+                          'diverged': int(np.count_nonzero(sr['diverged'][m])),
                           'worst_abs_x_over_kc': float(np.max(sr['max_abs_x_over_kc'][m])),
                           'median_peak_shortfall': float(np.median(sr['peak_shortfall'][m]
                                                                    .max(axis=1)))})

@@ -72,7 +72,7 @@ class _Centred:
 def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | None = None,
                    progress=None, record: bool = True, disturbance=None, drop_every: int = 0,
                    delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
-                   timing: bool = False) -> dict:
+                   timing: bool = False, freeze_diverged: bool = False) -> dict:
     """Run N closed loops at once. q0/dq0 (N, 3), payloads (N,). Returns arrays (K, N, ...).
 
     ``disturbance(t) -> (N, 3)``, when given, replaces the scenario's additive joint
@@ -85,7 +85,9 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     ``law`` is one of ``ibnlf_ros.core.baselines.LAWS`` (``pd`` and ``ctc`` get the true
     model, per-run payloads included). ``track`` = i keeps x and x_ref of run i in the summary
     (``track_x``, ``track_x_ref``, (K, 3)); ``timing`` keeps the wall time of each control
-    step of the batch (``step_seconds``, (K,)).
+    step of the batch (``step_seconds``, (K,)). ``freeze_diverged``: a run whose plant state
+    diverges is held there (``SimulatedArm``) instead of raising; ``summary['diverged']`` (N,)
+    and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
     """
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params
@@ -96,7 +98,8 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         dq0 = np.tile(dq0s, (n, 1))
     q0 = np.atleast_2d(q0)
     n = q0.shape[0]
-    arm = SimulatedArm(cfg, q0, dq0 if dq0 is not None else np.zeros_like(q0), payloads)
+    arm = SimulatedArm(cfg, q0, dq0 if dq0 is not None else np.zeros_like(q0), payloads,
+                       freeze_diverged=freeze_diverged)
     kin = sc.kinematics
     if kin.n != arm.q.shape[-1]:
         raise ScenarioError(f'{sc.path}: the controller\'s model has {kin.n} joints '
@@ -207,6 +210,8 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         if progress is not None and (k % 500 == 0 or k == steps):
             progress(t)
     log.update(log_flags)
+    summary['diverged'] = arm.diverged.copy()
+    summary['diverged_at'] = arm.diverged_at.copy()
     log['summary'] = summary
     log['t'] = np.arange(steps + 1) * dt_ns * 1e-9
     log['kc'] = params.kc

@@ -183,7 +183,8 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
                              draws['payload'][sl], progress=progress, record=False,
                              disturbance=_disturbance(draws['d'][sl], draws['t_on'][sl],
                                                       draws['t_off'][sl]),
-                             law=law, track=0 if index == 0 else None, timing=True)
+                             law=law, track=0 if index == 0 else None, timing=True,
+                             freeze_diverged=True)
     s = log['summary']
     k = s['samples']
     out = {
@@ -197,6 +198,8 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
         'saturation_time': s['limited_samples'] * dt,
         # wall time of one robot's control step: the batched step over the chunk's runs
         'step_seconds': s['step_seconds'] / (sl.stop - sl.start),
+        # runs whose plant state diverged, held there from then on (SimulatedArm)
+        'diverged': s.get('diverged', np.zeros(sl.stop - sl.start, dtype=bool)),
     }
     if index == 0:
         out['track_t'] = log['t']
@@ -292,6 +295,10 @@ def run_study(spec: StudySpec, laws, out: Path, engine: str = 'local', address=N
     for law in laws:
         parts = [dict(np.load(_chunk_path(out, law, i))) for i in range(spec.chunks)]
         res = {k: np.concatenate([p[k] for p in parts]) for k in RUN_KEYS + ('step_seconds',)}
+        # chunks saved before 'diverged' existed: none of their runs diverged (it raised)
+        res['diverged'] = np.concatenate([p['diverged'] if 'diverged' in p else
+                                          np.zeros(p['violations'].shape, dtype=bool)
+                                          for p in parts])
         for k in ('track_t', 'track_x', 'track_x_ref'):
             res[k] = parts[0][k]
         results[law] = res
@@ -352,6 +359,7 @@ def summarise(results: dict) -> dict:
             'peak_tau_worst': float(np.max(r['peak_tau'])),
             'rms_tau_median': float(np.median(r['rms_tau'])),
             'saturation_time_mean': float(np.mean(r['saturation_time'])),
+            'diverged_runs': int(np.count_nonzero(r['diverged'])) if 'diverged' in r else 0,
             'step_us_median': float(np.median(us)),
             'step_us_p99': float(np.percentile(us, 99)),
         }
@@ -375,6 +383,11 @@ def table_markdown(table: dict) -> str:
                 m['saturation_time_mean'],
                 f'{m["step_us_median"]:.1f} / {m["step_us_p99"]:.1f}']
         lines.append('| ' + ' | '.join(f.format(v) for (_, f), v in zip(_COLUMNS, vals)) + ' |')
+    gone = [f'{law} {m["diverged_runs"]} of {m["runs"]}' for law, m in table.items()
+            if m.get('diverged_runs')]
+    if gone:
+        lines += ['', f'Runs whose plant state diverged (held there from then on, counted with '
+                      f'their violations): {", ".join(gone)}.']
     return '\n'.join(lines) + '\n'
 
 

@@ -191,3 +191,27 @@ def test_graze_and_waypoints_references_are_about_box_center():
         else:                  # the corners at +-0.7 kc in (x2, x3), x1 at the centre
             np.testing.assert_allclose(rel.max(0)[1:], 0.7, atol=1e-9)
             np.testing.assert_allclose(xd[:, 0], p.box_center[0], atol=1e-12)
+
+
+def test_a_diverging_run_is_held_and_flagged_while_the_others_go_on():
+    from sim_plant.arm import SimulatedArm
+    from sim_plant.dynamics import PlantDivergedError
+    cfg = PlantConfig({'effort_limit': [1e5] * 3, 'dt': 0.001, 'substeps': 1})
+    q0 = np.array([[0.2, 1.0, 0.5], [0.2, 1.0, 0.5]])
+    tau = np.array([[0.0, 0.0, 9.8], [0.0, 0.0, 1e5]])   # run 1: 1e5 N on a 1 kg joint
+    arm = SimulatedArm(cfg, q0, np.zeros_like(q0), freeze_diverged=True)
+    alone = SimulatedArm(cfg, q0[:1], np.zeros((1, 3)))
+    held = None
+    for _ in range(300):
+        arm.advance(tau)
+        alone.advance(tau[:1])
+        if arm.diverged[1] and held is None:
+            held = arm.q[1].copy(), arm.t
+    assert arm.diverged.tolist() == [False, True]
+    assert held is not None and arm.diverged_at[1] == pytest.approx(held[1])
+    assert np.all(np.isfinite(arm.q)) and np.array_equal(arm.q[1], held[0])
+    np.testing.assert_array_equal(arm.q[0], alone.q[0])   # run 0 as if alone
+    plain = SimulatedArm(cfg, q0, np.zeros_like(q0))
+    with pytest.raises(PlantDivergedError, match='run 1'):
+        for _ in range(300):
+            plain.advance(tau)
