@@ -431,7 +431,7 @@ def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dic
     ax.set_title('(a) tracking error')
     ax = fig.add_subplot(gs[0, 2:4])
     ax.boxplot([results[k]['min_margin'] for k in laws], tick_labels=laws)
-    ax.axhline(0.0, color='r', lw=1, label='the bound |x_i| = kc_i')
+    ax.axhline(0.0, color='r', lw=1, label='the bound |x_i - c_i| = kc_i')
     floor = -1.0                  # far outside is far outside: show the count, not the scale
     for j, k in enumerate(laws, start=1):
         below = int(np.count_nonzero(results[k]['min_margin'] < floor))
@@ -440,7 +440,7 @@ def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dic
                         textcoords='offset points', ha='center', fontsize=8, color='C3')
     lo = min(float(np.min(results[k]['min_margin'])) for k in laws)
     ax.set_ylim(max(lo, floor) - 0.05, 1.0)
-    ax.set_ylabel('min over t, i of 1 - |x_i| / kc_i')
+    ax.set_ylabel('min over t, i of 1 - |x_i - c_i| / kc_i')
     ax.set_title('(b) minimum barrier margin')
     ax.legend(loc='upper right', fontsize=8)
     ax = fig.add_subplot(gs[0, 4:6])
