@@ -86,8 +86,8 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     model, per-run payloads included). ``track`` = i keeps x and x_ref of run i in the summary
     (``track_x``, ``track_x_ref``, (K, 3)); ``timing`` keeps the wall time of each control
     step of the batch (``step_seconds``, (K,)). ``freeze_diverged``: a run whose plant state
-    diverges is held there (``SimulatedArm``) instead of raising; ``summary['diverged']`` (N,)
-    and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
+    diverges is held there (``SimulatedArm``) instead of raising; then ``summary['diverged']``
+    (N,) and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
     """
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params
@@ -210,8 +210,9 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         if progress is not None and (k % 500 == 0 or k == steps):
             progress(t)
     log.update(log_flags)
-    summary['diverged'] = arm.diverged.copy()
-    summary['diverged_at'] = arm.diverged_at.copy()
+    if freeze_diverged:
+        summary['diverged'] = arm.diverged.copy()
+        summary['diverged_at'] = arm.diverged_at.copy()
     log['summary'] = summary
     log['t'] = np.arange(steps + 1) * dt_ns * 1e-9
     log['kc'] = params.kc
