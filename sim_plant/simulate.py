@@ -12,6 +12,7 @@ DIR/run.npz, and prints the metrics table. It exits with status 4 when the run l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -48,10 +49,30 @@ def _progress_printer(stream, total_s: float):
 EXIT_LEFT_THE_BOX = 4      # simulate's (and demo's) exit status when a run violated the box
 
 
+class _Centred:
+    """A model's kinematics seen from box_center c: fk(q) - c, the same Jacobian."""
+
+    def __init__(self, kin, center) -> None:
+        self._kin, self._c = kin, np.asarray(center, dtype=float)
+
+    def __getattr__(self, name):
+        return getattr(self._kin, name)
+
+    def fk(self, q):
+        return self._kin.fk(q) - self._c
+
+    def jacobian(self, q):
+        return self._kin.jacobian(q)
+
+    def fk_jacobian(self, q):
+        x, J = self._kin.fk_jacobian(q)
+        return x - self._c, J
+
+
 def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | None = None,
                    progress=None, record: bool = True, disturbance=None, drop_every: int = 0,
                    delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
-                   timing: bool = False) -> dict:
+                   timing: bool = False, freeze_diverged: bool = False) -> dict:
     """Run N closed loops at once. q0/dq0 (N, 3), payloads (N,). Returns arrays (K, N, ...).
 
     ``disturbance(t) -> (N, 3)``, when given, replaces the scenario's additive joint
@@ -64,7 +85,9 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     ``law`` is one of ``ibnlf_ros.core.baselines.LAWS`` (``pd`` and ``ctc`` get the true
     model, per-run payloads included). ``track`` = i keeps x and x_ref of run i in the summary
     (``track_x``, ``track_x_ref``, (K, 3)); ``timing`` keeps the wall time of each control
-    step of the batch (``step_seconds``, (K,)).
+    step of the batch (``step_seconds``, (K,)). ``freeze_diverged``: a run whose plant state
+    diverges is held there (``SimulatedArm``) instead of raising; then ``summary['diverged']``
+    (N,) and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
     """
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params
@@ -75,17 +98,19 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         dq0 = np.tile(dq0s, (n, 1))
     q0 = np.atleast_2d(q0)
     n = q0.shape[0]
-    arm = SimulatedArm(cfg, q0, dq0 if dq0 is not None else np.zeros_like(q0), payloads)
+    arm = SimulatedArm(cfg, q0, dq0 if dq0 is not None else np.zeros_like(q0), payloads,
+                       freeze_diverged=freeze_diverged)
     kin = sc.kinematics
     if kin.n != arm.q.shape[-1]:
         raise ScenarioError(f'{sc.path}: the controller\'s model has {kin.n} joints '
                             f'{list(kin.joint_names)}, the plant\'s {arm.q.shape[-1]}')
     nj = kin.n
     center = params.box_center
-    if law != 'iblf' and bool(np.any(center != 0.0)):
-        raise ScenarioError(f'{sc.path}: law {law!r} knows only a box centred at the origin, '
-                            f'got box_center {center.tolist()}')
-    ctrl = make_law(law, params, kin, batch=n, dynamics=arm.dyn)
+    # a baseline knows only a box centred at the origin: it sees x - c and x_d - c (as the
+    # iBLF does inside), which is the same law about box_center
+    shift = law != 'iblf' and bool(np.any(center != 0.0))
+    ctrl = make_law(law, params, _Centred(kin, center) if shift else kin, batch=n,
+                    dynamics=arm.dyn)
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
@@ -141,12 +166,15 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         xd, dxd, ddxd = ref.sample(t_meas * 1e-9)
         dt = 0.0 if t_prev is None else (t_meas - t_prev) * 1e-9
         t_prev = t_meas
+        xl = xd - center if shift else xd
         if timing:
             t0 = time.perf_counter()
-            tau, d = ctrl.step(q, dq, xd, dxd, ddxd, dt)
+            tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
             summary['step_seconds'][k] = time.perf_counter() - t0
         else:
-            tau, d = ctrl.step(q, dq, xd, dxd, ddxd, dt)
+            tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
+        if shift:
+            d = dataclasses.replace(d, x=d.x + center)
         x_true = kin.fk(arm.q)
         ratio = np.abs(x_true - center) / params.kc                 # the true position, at t_k
         nz2 = np.sum(d.z * d.z, axis=-1)
@@ -182,6 +210,9 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         if progress is not None and (k % 500 == 0 or k == steps):
             progress(t)
     log.update(log_flags)
+    if freeze_diverged:
+        summary['diverged'] = arm.diverged.copy()
+        summary['diverged_at'] = arm.diverged_at.copy()
     log['summary'] = summary
     log['t'] = np.arange(steps + 1) * dt_ns * 1e-9
     log['kc'] = params.kc
