@@ -153,3 +153,34 @@ def test_metadata_has_the_keys_rosbag2_reads(demo):
     qos = yaml.safe_load(a['topics_with_message_count'][0]['topic_metadata']
                          ['offered_qos_profiles'])
     assert isinstance(qos, list) and 'reliability' in qos[0] and 'durability' in qos[0]
+
+
+def test_analyze_compares_an_iblf_bag_with_a_blf_bag_recorded_through_the_nodes(demo, tmp_path):
+    """law:=blf through the real nodes (issue 12): its bag reproduces the offline blf run, and
+    `analyze` of the two bags gives one table with a column a law."""
+    from sim_plant.simulate import simulate_batch
+    d = yaml.safe_load(load_scenario('paper').path.read_text())
+    d['/**']['ros__parameters'].update(scenario='paper-blf', duration=3.0)
+    d['ibnlf_controller']['ros__parameters']['law'] = 'blf'
+    path = tmp_path / 'paper-blf.yaml'
+    path.write_text(yaml.safe_dump(d))
+    env = Procs(tmp_path, new_domain()).env
+    out = tmp_path / 'blf'
+    r = subprocess.run([str(LIB / 'demo'), '--scenario', str(path), '--out', str(out)],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    run = load_run(out / 'bag')
+    sim = simulate_batch(load_scenario(str(path)), law='blf')
+    assert run['t'].size == sim['t'].size == 3001
+    assert np.max(np.abs(run['x'] - sim['x'][:, 0])) <= 1e-6
+    assert np.max(np.abs(run['tau'] - sim['tau'][:, 0])) <= 1e-6 * np.max(np.abs(sim['tau']))
+    cmp_dir = tmp_path / 'cmp'
+    r = subprocess.run([str(LIB / 'analyze'), str(demo['out'] / 'bag'), str(out / 'bag'),
+                        '--out', str(cmp_dir)], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    law_row = [ln for ln in r.stdout.splitlines() if ln.startswith('law ')]
+    assert law_row and law_row[0].split()[1:] == ['iblf', 'blf'], r.stdout
+    doc = json.loads((cmp_dir / 'metrics.json').read_text())
+    assert doc['comparison'] and [m['law'] for m in doc['runs']] == ['iblf', 'blf']
+    assert (cmp_dir / 'figure.png').read_bytes()[:4] == b'\x89PNG'

@@ -28,7 +28,7 @@ ibnlf_controller:
     p_hat_initial: [0.1, 0.1, 0.1]
     weight_initial: 0.0
     # effort_limit: not set, so the URDF's: 87 N m (joints 1-4), 12 N m (5-7)
-    safety_mass: 5.0
+    safety_mass: 13.0                   # [kg] bounds the largest task-space mass over the box: 12.8 with 1 kg (sampled)
     nullspace_stiffness: 50.0           # [N m/rad] towards the posture, in the null space
     nullspace_damping: 5.0              # [N m s/rad]
     posture: [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]

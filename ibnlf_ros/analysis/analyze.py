@@ -290,11 +290,15 @@ class _Run:
         if len(segs) > 1:
             segs = [s for s in segs if s.metrics.n > 1]
         out = []
+        first = (self.changes[0][1] if self.by_stamp and self.changes
+                 else self.initial_params or {})
+        law = first.get('law')                 # read-only: one law a bag
         for k, s in enumerate(segs):
             name = label if len(segs) == 1 else \
                 f'{label}#{k}' + (' ' + ','.join(s.changes) if s.changes else '')
             m = s.metrics.result(scenario or label, extra={
-                'label': name, 'source': str(self.path), 't_start': s.t_start})
+                'label': name, 'source': str(self.path), 't_start': s.t_start,
+                **({'law': str(law)} if law else {})})
             if self.recovered is not None:
                 m['recovered'] = self.recovered
             t, v = s.env.series()

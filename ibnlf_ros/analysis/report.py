@@ -55,6 +55,9 @@ def format_comparison(items: Sequence[Mapping]) -> str:
     width = max(14, *(len(s) + 2 for s in labels))
     head = f"{'metric':<30}" + ''.join(f'{s:>{width}}' for s in labels)
     lines = [head]
+    if any(m.get('law') for m in items):         # which control law each bag ran
+        lines.append(f"{'law':<30}" + ''.join(f"{str(m.get('law', '?')):>{width}}"
+                                              for m in items))
     for key, label in _ROWS + (('violations', 'violations'),):
         for ax in range(3):
             vals = []
