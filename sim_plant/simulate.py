@@ -20,15 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from ibnlf_ros.analysis.report import format_table, write_figure, write_metrics
-from ibnlf_ros.core.baselines import make_law
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.core.metrics import compute_metrics
 from ibnlf_ros.scenario import Scenario, load_scenario
 
-from .arm import SimulatedArm
 from .config import PlantConfig
 
-__all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report',
+__all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
            'EXIT_LEFT_THE_BOX', 'main']
 
 
@@ -89,6 +87,10 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     diverges is held there (``SimulatedArm``) instead of raising; then ``summary['diverged']``
     (N,) and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
     """
+    # imported here, not at the top: the compiled engines' processes need neither
+    from ibnlf_ros.core.baselines import make_law
+
+    from .arm import SimulatedArm
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params
     if q0 is None:
@@ -220,16 +222,20 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     return log
 
 
+ENGINES = ('numpy', 'numba', 'c')
+
+
 def simulate(sc: Scenario, progress=None, engine: str = 'numpy') -> dict:
-    """One closed loop; arrays (K, 3). ``engine``: 'numpy' (the reference) or 'numba'
-    (``sim_plant.fast``, the same loop compiled; iblf on the RRP arm)."""
-    if engine == 'numba':
+    """One closed loop; arrays (K, 3). ``engine``: 'numpy' (the reference), 'numba' or 'c'
+    (``sim_plant.fast``, the same loop compiled by numba or by the C compiler; iblf on the
+    RRP arm)."""
+    if engine in ('numba', 'c'):
         from .fast import simulate_batch_fast
-        log = simulate_batch_fast(sc, progress=progress)
+        log = simulate_batch_fast(sc, progress=progress, engine=engine)
     elif engine == 'numpy':
         log = simulate_batch(sc, progress=progress)
     else:
-        raise ValueError(f"engine must be 'numpy' or 'numba', got {engine!r}")
+        raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
     return {k: (v[:, 0] if isinstance(v, np.ndarray) and v.ndim >= 2
                 and k not in ('kc', 'box_center') else v)
             for k, v in log.items()}
@@ -271,8 +277,16 @@ def write_report(out: Path, sc: Scenario, run: dict, metrics: dict,
     if figure:
         write_figure(out / 'figure.png', [dict(run, label=sc.name)],
                      title=f'{sc.name}: {sc.duration:g} s (offline simulation)')
-    np.savez_compressed(out / 'run.npz', **{k: v for k, v in run.items()
-                                            if isinstance(v, np.ndarray)})
+    # stored, not deflated: the series are noisy doubles that deflate by a fifth, for more
+    # time than the compiled run itself takes (0.1 s of a 10 s paper run)
+    np.savez(out / 'run.npz', **{k: v for k, v in run.items() if isinstance(v, np.ndarray)})
+
+
+def _build_errors(engine: str) -> tuple:
+    if engine != 'c':
+        return ()
+    from .cengine import CompileError, CompilerNotFoundError
+    return (CompileError, CompilerNotFoundError)
 
 
 def main(argv=None) -> int:
@@ -282,8 +296,9 @@ def main(argv=None) -> int:
     ap.add_argument('--duration', type=float, default=None, help='override the duration [s]')
     ap.add_argument('--window', type=float, default=4.0, help='late window [s] (default 4)')
     ap.add_argument('--no-figure', action='store_true', help='skip figure.png')
-    ap.add_argument('--engine', choices=('numpy', 'numba'), default='numpy',
-                    help='numpy (the reference, default) or numba (compiled, iblf on RRP)')
+    ap.add_argument('--engine', choices=ENGINES, default='numpy',
+                    help='numpy (the reference, default), numba or c (compiled, iblf on RRP; '
+                         'c needs a C compiler, numba the numba package)')
     a = ap.parse_args(argv)
     try:
         sc = load_scenario(a.scenario, a.duration)
@@ -295,8 +310,10 @@ def main(argv=None) -> int:
     try:
         run = simulate(sc, progress=_progress_printer(sys.stderr, sc.duration),
                        engine=a.engine)
-    except NotImplementedError as exc:
-        print(f'simulate: --engine numba: {exc}', file=sys.stderr)
+    except RuntimeError as exc:         # NotImplementedError, or no C compiler
+        if not isinstance(exc, (NotImplementedError, *_build_errors(a.engine))):
+            raise
+        print(f'simulate: --engine {a.engine}: {exc}', file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
     m = metrics_of(sc, run, a.window)

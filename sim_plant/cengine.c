@@ -1,0 +1,566 @@
+/* The offline closed loop of sim_plant.fast in C: the iBLF step and the RK4 plant, per robot.
+ *
+ * The numba kernels of sim_plant/fast_numba.py, expression by expression (same expressions,
+ * same order, so the two and the numpy path agree to rounding):
+ *   axis_terms = _axis    (iblf.axis_terms on floats, with its series branch)
+ *   fk_jac     = _fk_jac  (RRP forward kinematics and Jacobian)
+ *   accel      = _accel   (RRPDynamics._accel, LDL^T with M23 = 0)
+ *   rk4        = _rk4     (integrator.rk4_hold for one arm)
+ *   step       = _step    (IblfController.step for one robot: the adaptation, the RBF layer,
+ *                          the barrier-first allocation, the brakes, the tracking yield,
+ *                          the push-back)
+ *   ibnlf_block = _block  (samples k0 .. k0 + nsteps - 1 for every robot)
+ * Compiled by sim_plant/cengine.py with the system C compiler (-O2, no -ffast-math: IEEE
+ * semantics as numpy's) and called through ctypes. Arrays are C-contiguous doubles, int64
+ * and bools as one byte (numpy's bool_), in the shapes sim_plant.fast.prepare gives them.
+ */
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+typedef int64_t i64;
+typedef unsigned char u8;
+
+/* Python's max/min of two floats (max(a, b) is b only when b > a) */
+static inline double pmax(double a, double b) { return b > a ? b : a; }
+static inline double pmin(double a, double b) { return b < a ? b : a; }
+
+static inline double sgn(double v) { return v > 0.0 ? 1.0 : (v < 0.0 ? -1.0 : 0.0); }
+
+static inline double f_of(double u, double kc)
+{
+    double au = fabs(u);
+    return sgn(u) * 0.5 * log1p(2.0 * au / (kc - au));
+}
+
+/* iblf.axis_terms on floats: alpha (13), its derivative, phi (18) */
+static void axis_terms(double x, double dx, double xd, double dxd, double ddxd, double kc,
+                       double kz, double *alpha, double *dalpha, double *phi)
+{
+    double z = x - xd;
+    double kz_ = kc * fabs(z);
+    double D;
+    if (z >= 0.0)
+        D = (kc - x) * (kc + xd) + kz_;
+    else
+        D = (kc - xd) * (kc + x) + kz_;
+    double w = z * kc / D;
+    double F;
+    if (fabs(w) <= 0.5)
+        F = atanh(w);
+    else
+        F = f_of(x, kc) - f_of(xd, kc);
+    double L = w == 0.0 ? 1.0 : F / w;
+    double T;
+    if (fabs(w) < 0.03) {                      /* _series_T by Horner in w^2 */
+        double w2 = w * w;
+        T = 0.0 * w2;
+        for (int n = 6; n >= 0; n--)
+            T = T * w2 + 1.0 / (2 * n + 3);
+    } else {
+        T = (F - w) / (w * w * w);
+    }
+    double A = L * kc / D;
+    double ex = (kc - x) * (kc + x);
+    double exd = (kc - xd) * (kc + xd);
+    double rb = ex * A / kc;
+    double drb_dx = (-2.0 * x * A + (x * L - kc * w * T) * kc / D) / kc;
+    double drb_dxd = ex * (xd * L + kc * w * T) / (D * exd);
+    *alpha = -kz * z + dxd * rb;
+    *dalpha = -kz * (dx - dxd) + ddxd * rb + dxd * (drb_dx * dx + drb_dxd * dxd);
+    *phi = kc * kc * z / ((kc - x) * (kc + x));
+}
+
+static void fk_jac(const double *q, double l1, double *x, double J[3][3])
+{
+    double s = sin(q[1]), c = cos(q[1]);
+    double s1 = sin(q[0]), c1 = cos(q[0]);
+    double qs = q[2] * s;
+    x[0] = q[2] * c;
+    x[1] = l1 * c1 - qs * s1;
+    x[2] = l1 * s1 + qs * c1;
+    J[0][0] = 0.0;
+    J[0][1] = -qs;
+    J[0][2] = c;
+    J[1][0] = -l1 * s1 - qs * c1;
+    J[1][1] = -q[2] * c * s1;
+    J[1][2] = -s * s1;
+    J[2][0] = l1 * c1 - qs * s1;
+    J[2][1] = q[2] * c * c1;
+    J[2][2] = s * c1;
+}
+
+/* RRPDynamics._accel: qdd from M qdd = tau - C qd - G - F (LDL^T, M23 = 0) */
+static void accel(double q1, double q2, double q3, double d1, double d2, double d3,
+                  double t1, double t2, double t3, double m3, double m2, double I1, double I2,
+                  double l1, double fv, double fc, double eps, double g, double *out)
+{
+    (void)q1;
+    double s = sin(q2), c = cos(q2);
+    double m11 = m3 * q3 * q3 * s * s + (m2 + m3) * l1 * l1 + I1;
+    double m12 = m3 * q3 * l1 * c;
+    double m13 = m3 * l1 * s;
+    double m22 = m3 * q3 * q3 + I2;
+    double m33 = m3;
+    double h1 = m3 * ((q3 * q3 * s * c * d2 + q3 * s * s * d3) * d1
+                      + (q3 * q3 * s * c * d1 - l1 * q3 * s * d2 + l1 * c * d3) * d2
+                      + (q3 * s * s * d1 + l1 * c * d2) * d3);
+    double h2 = m3 * (-q3 * q3 * s * c * d1 * d1 + q3 * d3 * d2 + q3 * d2 * d3);
+    double h3 = m3 * (-q3 * s * s * d1 * d1 - q3 * d2 * d2);
+    double r1 = t1 - h1 - (fv * d1 + fc * tanh(d1 / eps));
+    double r2 = t2 - h2 + m3 * g * q3 * s - (fv * d2 + fc * tanh(d2 / eps));
+    double r3 = t3 - h3 - m3 * g * c - (fv * d3 + fc * tanh(d3 / eps));
+    double D1 = m11;
+    double L21 = m12 / D1;
+    double L31 = m13 / D1;
+    double D2 = m22 - L21 * L21 * D1;
+    double L32 = -L21 * L31 * D1 / D2;
+    double D3 = m33 - L31 * L31 * D1 - L32 * L32 * D2;
+    double y1 = r1;
+    double y2 = r2 - L21 * y1;
+    double y3 = r3 - L31 * y1 - L32 * y2;
+    double a3 = y3 / D3;
+    double a2 = y2 / D2 - L32 * a3;
+    double a1 = y1 / D1 - L21 * a2 - L31 * a3;
+    out[0] = a1;
+    out[1] = a2;
+    out[2] = a3;
+}
+
+/* integrator.rk4_hold for one arm, in place; pl = (m2, I1, I2, l1, fv, fc, eps, g, dt) */
+static void rk4(double *q, double *dq, const double *tau, double dt, i64 substeps, double m3,
+                const double *pl)
+{
+    double m2 = pl[0], I1 = pl[1], I2 = pl[2], l1 = pl[3], fv = pl[4], fc = pl[5],
+           eps = pl[6], g = pl[7];
+    double h = dt / (double)substeps;
+    double t1 = tau[0], t2 = tau[1], t3 = tau[2];
+    double s[6], k[4][6], y[6], a[3];
+    for (int i = 0; i < 3; i++) {
+        s[i] = q[i];
+        s[3 + i] = dq[i];
+    }
+    for (i64 sub = 0; sub < substeps; sub++) {
+        for (int stage = 0; stage < 4; stage++) {
+            if (stage == 0) {
+                for (int i = 0; i < 6; i++)
+                    y[i] = s[i];
+            } else if (stage < 3) {
+                for (int i = 0; i < 6; i++)
+                    y[i] = s[i] + 0.5 * h * k[stage - 1][i];
+            } else {
+                for (int i = 0; i < 6; i++)
+                    y[i] = s[i] + h * k[2][i];
+            }
+            accel(y[0], y[1], y[2], y[3], y[4], y[5], t1, t2, t3, m3, m2, I1, I2, l1, fv, fc,
+                  eps, g, a);
+            k[stage][0] = y[3];
+            k[stage][1] = y[4];
+            k[stage][2] = y[5];
+            k[stage][3] = a[0];
+            k[stage][4] = a[1];
+            k[stage][5] = a[2];
+        }
+        for (int i = 0; i < 6; i++)
+            s[i] = s[i] + (h / 6.0) * (k[0][i] + 2.0 * k[1][i] + 2.0 * k[2][i] + k[3][i]);
+    }
+    for (int i = 0; i < 3; i++) {
+        q[i] = s[i];
+        dq[i] = s[3 + i];
+    }
+}
+
+/* The network's constant layout (RBFNetwork, and its factored form: sim_plant.fast._factor) */
+typedef struct {
+    i64 nodes;
+    const double *ck;       /* (nodes, 12) */
+    const double *ck2;      /* (nodes,) */
+    const i64 *kidx;        /* (nk,) the inputs that count */
+    i64 nk;
+    int factored;
+    const i64 *fidx;        /* (nodes, fcols) */
+    i64 fcols;
+    const double *fval;     /* (frows, fwidth) */
+    i64 fwidth;
+    const i64 *fcount;      /* (nk,) */
+    const u8 *same;         /* (nodes,) same[j]: node j's centre indices are node j-1's */
+} Net;
+
+/* The per-robot outputs of one step (xo, zo, omo, txo, mo, so of _block, and wn) */
+typedef struct {
+    double x[3], z[3], om[3], tx[3], margin[3], shortfall[3], wn[3];
+} StepOut;
+
+/* IblfController.step for robot i (batch semantics). flags: saturated, violation, limited
+ * (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the numpy path).
+ * cp rows: kc, kz, kw, gamma, sigma, sigma_p, delta, limit, brake zone, brake stiffness;
+ * cp[10] = (decel, gain, r_min, decel_r, gain_r, stiff_r, spin, zone_r, spin gain). */
+static void step(i64 i, const double *qm, const double *dqm, const double *xd,
+                 const double *dxd, const double *ddxd, double h, double *Wi, double *p_hat,
+                 double *S, double *om_prev, double *dp_prev, u8 *active, const double *cp,
+                 const Net *net, double l1, double *tau, StepOut *o, double *E, int *flags)
+{
+    const double *kc = cp + 0 * 12, *kz = cp + 1 * 12, *kw = cp + 2 * 12, *gam = cp + 3 * 12;
+    const double *sig = cp + 4 * 12, *sigp = cp + 5 * 12, *dlt = cp + 6 * 12;
+    const double *lim = cp + 7 * 12, *zone = cp + 8 * 12, *stiff = cp + 9 * 12;
+    const double *c10 = cp + 10 * 12, *kin = cp + 11 * 12;
+    const i64 nodes = net->nodes;
+    double *ph = p_hat + 3 * i, *omp = om_prev + 3 * i, *dpp = dp_prev + 3 * i;
+    double *wn = o->wn;
+    /* forward Euler of (22)-(23) with the previous derivative */
+    if (h > 0.0 && active[i]) {
+        for (int a = 0; a < 3; a++) {
+            double hg = h * gam[a];
+            double fw = 1.0 - hg * sig[a];
+            double ho = hg * omp[a];
+            double acc = 0.0;
+            double *Wa = Wi + a * nodes;
+            for (i64 j = 0; j < nodes; j++) {
+                double w_ = Wa[j] * fw;
+                w_ = w_ - ho * S[j];
+                Wa[j] = w_;
+                acc += w_ * w_;
+            }
+            wn[a] = sqrt(acc);
+            ph[a] = pmax(ph[a] + h * dpp[a], 0.0);
+        }
+    } else {
+        for (int a = 0; a < 3; a++) {
+            double acc = 0.0;
+            const double *Wa = Wi + a * nodes;
+            for (i64 j = 0; j < nodes; j++)
+                acc += Wa[j] * Wa[j];
+            wn[a] = sqrt(acc);
+        }
+    }
+    double x[3], dx[3], J[3][3];
+    fk_jac(qm, l1, x, J);
+    int viol = 0;
+    for (int a = 0; a < 3; a++) {
+        dx[a] = J[a][0] * dqm[0] + J[a][1] * dqm[1] + J[a][2] * dqm[2];
+        o->margin[a] = 1.0 - fabs(x[a]) / kc[a];
+        if (o->margin[a] <= 0.0)
+            viol = 1;
+    }
+    double alpha[3], dal[3], phi[3], om[3];
+    for (int a = 0; a < 3; a++) {
+        double xs = o->margin[a] <= 0.0 ? 0.0 : x[a];
+        axis_terms(xs, dx[a], xd[a], dxd[a], ddxd[a], kc[a], kz[a], &alpha[a], &dal[a],
+                   &phi[a]);
+        o->z[a] = x[a] - xd[a];
+        om[a] = dx[a] - alpha[a];
+    }
+    /* S(Z), Z = [x, dx, alpha, dalpha]: |zk|^2 - 2 zk.ck + |ck|^2 as RBFNetwork */
+    double Z[12], zk[12];
+    for (int a = 0; a < 3; a++) {
+        Z[a] = x[a];
+        Z[3 + a] = dx[a];
+        Z[6 + a] = alpha[a];
+        Z[9 + a] = dal[a];
+    }
+    double zz = 0.0;
+    for (int m = 0; m < 12; m++) {
+        zk[m] = Z[m] * kin[m];
+        zz += zk[m] * zk[m];
+    }
+    double ws0 = 0.0, ws1 = 0.0, ws2 = 0.0;
+    const double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
+    if (net->factored) {
+        /* exp(-sum_m u_m^2) = prod_m exp(-u_m^2): one exp per distinct centre value */
+        for (i64 mm = 0; mm < net->nk; mm++) {
+            i64 m = net->kidx[mm];
+            for (i64 v = 0; v < net->fcount[mm]; v++) {
+                double u = zk[m] - net->fval[mm * net->fwidth + v];
+                E[mm * net->fwidth + v] = exp(-(u * u));
+            }
+        }
+        double sj = 1.0;
+        for (i64 j = 0; j < nodes; j++) {
+            /* a node whose centre repeats the previous node's has its product, bit for bit
+               (the literal layout: one product for all nodes) */
+            if (j == 0 || !net->same[j]) {
+                const i64 *fj = net->fidx + j * net->fcols;
+                sj = 1.0;
+                for (i64 mm = 0; mm < net->nk; mm++)
+                    sj *= E[mm * net->fwidth + fj[mm]];
+            }
+            S[j] = sj;
+            ws0 += W0[j] * sj;
+            ws1 += W1[j] * sj;
+            ws2 += W2[j] * sj;
+        }
+    } else {
+        for (i64 j = 0; j < nodes; j++) {
+            double dot = 0.0;
+            const double *ckj = net->ck + j * 12;
+            for (i64 mm = 0; mm < net->nk; mm++) {
+                i64 m = net->kidx[mm];
+                dot += zk[m] * ckj[m];
+            }
+            double d2 = zz - 2.0 * dot + net->ck2[j];
+            double sj = exp(-pmax(d2, 0.0));
+            S[j] = sj;
+            ws0 += W0[j] * sj;
+            ws1 += W1[j] * sj;
+            ws2 += W2[j] * sj;
+        }
+    }
+    double ws[3] = {ws0, ws1, ws2};
+    double *tx = o->tx;
+    double tw[3];
+    for (int a = 0; a < 3; a++) {
+        tw[a] = tanh(om[a] / dlt[a]);
+        tx[a] = -kw[a] * om[a] - phi[a] + ws[a] - ph[a] * tw[a];
+    }
+    double raw[3];
+    int over = 0;
+    for (int j = 0; j < 3; j++) {
+        raw[j] = tx[0] * J[0][j] + tx[1] * J[1][j] + tx[2] * J[2][j];
+        if (fabs(raw[j]) > lim[j])
+            over = 1;
+    }
+    int limited = over;                 /* the nominal command exceeds a limit */
+    /* the safety filter: brake, keep-out wall, spin brake */
+    double decel = c10[0], gain = c10[1];
+    double brake[3], boxb[3];
+    int braking = 0;
+    for (int a = 0; a < 3; a++) {
+        double s_ = sgn(x[a]);
+        double v = s_ * dx[a];
+        double hh = kc[a] - fabs(x[a]);
+        double push = gain * pmax(v - sqrt(2.0 * decel * pmax(hh, 0.0)), 0.0);
+        push = push + stiff[a] * pmax(zone[a] - hh, 0.0);
+        brake[a] = -s_ * push;
+        boxb[a] = brake[a];
+    }
+    double r = sqrt(x[1] * x[1] + x[2] * x[2]);
+    double sr = r > 0.0 ? r : 1.0;
+    double n1 = x[1] / sr, n2 = x[2] / sr;
+    double hr = r - c10[2];
+    double vr = -(n1 * dx[1] + n2 * dx[2]);
+    double pr = (c10[4] * pmax(vr - sqrt(2.0 * c10[3] * pmax(hr, 0.0)), 0.0)
+                 + c10[5] * pmax(c10[7] - hr, 0.0));
+    brake[1] = brake[1] + n1 * pr;
+    brake[2] = brake[2] + n2 * pr;
+    double spin[3];
+    for (int j = 0; j < 3; j++) {
+        if (j < 2) {
+            double ex_ = pmax(fabs(dqm[j]) - c10[6], 0.0);
+            spin[j] = -sgn(dqm[j]) * c10[8] * ex_;
+        } else {
+            spin[j] = 0.0;
+        }
+        if (brake[j] != 0.0 || spin[j] != 0.0)
+            braking = 1;
+    }
+    int pick = over || braking;
+    for (int j = 0; j < 3; j++)
+        o->shortfall[j] = 0.0;
+    if (pick || viol) {
+        double ts[3], tt[3], ft[3];
+        /* saturation.yield_to_safety: tracking does not push against an acting barrier */
+        for (int a = 0; a < 3; a++) {
+            double fa = tx[a] + phi[a];
+            ft[a] = (boxb[a] != 0.0 && boxb[a] * fa < 0.0) ? 0.0 : fa;
+        }
+        if (pr > 0.0 && r > 0.0) {
+            double c_ = n1 * ft[1] + n2 * ft[2];
+            if (c_ < 0.0) {
+                ft[1] = ft[1] - c_ * n1;
+                ft[2] = ft[2] - c_ * n2;
+            }
+        }
+        for (int j = 0; j < 3; j++) {
+            ts[j] = ((brake[0] - phi[0]) * J[0][j] + (brake[1] - phi[1]) * J[1][j]
+                     + (brake[2] - phi[2]) * J[2][j]) + spin[j];
+            tt[j] = ft[0] * J[0][j] + ft[1] * J[1][j] + ft[2] * J[2][j];
+        }
+        /* saturation.allocate */
+        double sigma_ = 1.0;
+        for (int j = 0; j < 3; j++) {
+            double sf = pmax(fabs(ts[j]) - lim[j], 0.0);
+            o->shortfall[j] = sf;
+            double tsc = pmin(pmax(ts[j], -lim[j]), lim[j]);
+            double room = tt[j] >= 0.0 ? lim[j] - tsc : lim[j] + tsc;
+            double aa = fabs(tt[j]);
+            if (aa > room && !(sf > 0.0))
+                sigma_ = pmin(sigma_, room / (aa > 0.0 ? aa : 1.0));
+        }
+        sigma_ = pmin(pmax(sigma_, 0.0), 1.0);
+        if (pick) {
+            for (int j = 0; j < 3; j++) {
+                double tsc = pmin(pmax(ts[j], -lim[j]), lim[j]);
+                double tj = o->shortfall[j] > 0.0 ? tsc : tsc + sigma_ * tt[j];
+                raw[j] = pmin(pmax(tj, -lim[j]), lim[j]);
+            }
+        }
+        if (sigma_ < 1.0)
+            over = 1;
+        if (viol) {
+            /* saturation.push_back, and tau_x = -sign(x_i) on the violated axes */
+            double p0[3];
+            for (int a = 0; a < 3; a++)
+                p0[a] = pmin(pmax(x[a], -kc[a]), kc[a]) - x[a];
+            double big = 0.0;
+            for (int j = 0; j < 3; j++) {
+                raw[j] = p0[0] * J[0][j] + p0[1] * J[1][j] + p0[2] * J[2][j];
+                big = pmax(big, fabs(raw[j]));
+            }
+            double den = big > 0.0 ? 0.05 * big : 1.0;
+            for (int j = 0; j < 3; j++)
+                raw[j] = pmin(pmax(raw[j] / den, -1.0), 1.0) * lim[j];
+            for (int a = 0; a < 3; a++)
+                tx[a] = o->margin[a] <= 0.0 ? -sgn(x[a]) : 0.0;
+        }
+    }
+    for (int j = 0; j < 3; j++)
+        tau[j] = pmin(pmax(raw[j], -lim[j]), lim[j]);
+    active[i] = !(over || viol);
+    for (int a = 0; a < 3; a++) {
+        omp[a] = om[a];
+        dpp[a] = om[a] * tw[a] - sigp[a] * ph[a];
+        o->x[a] = x[a];
+        o->om[a] = om[a];
+    }
+    flags[0] = over;
+    flags[1] = viol;
+    flags[2] = limited;
+}
+
+/* _block: samples k0 .. k0 + nsteps - 1 for every robot; status[i] = k + 1 where robot i
+ * diverged. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3); W (n, 3, nodes); S_prev
+ * (n, nodes); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n, 3); sums (2, n, 3); peaks
+ * (6, n, 3); counts (2, n); rec (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out
+ * (2, steps + 1, 3). Runs robots i0 .. i1 - 1; returns -1 when out of memory. */
+int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, double *dq,
+                double *tau, double *W, double *p_hat, double *S_prev, double *om_prev,
+                double *dp_prev, u8 *active, const double *m3s, const double *cp,
+                i64 nodes, const double *ck, const double *ck2, const i64 *kidx, i64 nk,
+                i64 factored, const i64 *fidx, i64 fcols, const double *fval, i64 fwidth,
+                const i64 *fcount, const double *pl, const double *lim_plant,
+                i64 substeps, const double *refs, const double *noise_q,
+                const double *noise_v, const double *dist, const double *t_on,
+                const double *t_off, double dist_start, double late_from, double max_dt,
+                double *sums, double *peaks, i64 *counts, double *rec, u8 *rec_flags,
+                i64 rec_k, i64 record, i64 track, double *track_out, i64 *status, i64 i0,
+                i64 i1)
+{
+    Net net = {nodes, ck, ck2, kidx, nk, (int)factored, fidx, fcols, fval, fwidth, fcount,
+               NULL};
+    double dt = dt_ns * 1e-9;
+    double dtf = pl[8];                     /* the plant's dt: arm.t = k dt */
+    const double *kc = cp;
+    /* the factored layer's exponentials, private to this call (callers run robot ranges
+       i0 .. i1 - 1 in parallel threads) */
+    i64 frows = nk > 0 ? nk : 1;
+    double *E = malloc(sizeof(double) * (size_t)(frows * (fwidth > 0 ? fwidth : 1)));
+    u8 *same = malloc((size_t)(nodes > 0 ? nodes : 1));
+    if (E == NULL || same == NULL) {
+        free(E);
+        free(same);
+        return -1;
+    }
+    for (i64 j = 0; j < nodes; j++)
+        same[j] = j > 0 && factored
+                  && memcmp(fidx + j * fcols, fidx + (j - 1) * fcols,
+                            sizeof(i64) * (size_t)fcols) == 0;
+    net.same = same;
+    for (i64 i = i0; i < i1; i++) {
+        if (status[i] != 0)
+            continue;
+        double qm[3], dqm[3], xt[3], Jt[3][3], ti[3];
+        StepOut o;
+        int flags[3];
+        double *qi = q + 3 * i, *dqi = dq + 3 * i, *taui = tau + 3 * i;
+        for (i64 kk = 0; kk < nsteps; kk++) {
+            i64 k = k0 + kk;
+            double t = (double)(k * dt_ns) * 1e-9;
+            for (int a = 0; a < 3; a++) {
+                qm[a] = qi[a] + noise_q[(kk * n + i) * 3 + a];
+                dqm[a] = dqi[a] + noise_v[(kk * n + i) * 3 + a];
+            }
+            double h = 0.0;
+            if (k > 0)
+                h = pmin(dt, max_dt);
+            const double *rk = refs + k * 9;
+            step(i, qm, dqm, rk, rk + 3, rk + 6, h, W + i * 3 * nodes, p_hat,
+                 S_prev + i * nodes, om_prev, dp_prev, active, cp, &net, pl[3], taui, &o, E,
+                 flags);
+            /* summary: the true position at t_k */
+            fk_jac(qi, pl[3], xt, Jt);
+            int anyv = 0;
+            double nz2 = 0.0, nt2 = 0.0;
+            for (int a = 0; a < 3; a++) {
+                i64 ia = i * 3 + a;
+                double rr = fabs(xt[a]) / kc[a];
+                if (rr >= 1.0)
+                    anyv = 1;
+                peaks[0 * n * 3 + ia] = pmax(peaks[0 * n * 3 + ia], rr);
+                peaks[1 * n * 3 + ia] = pmax(peaks[1 * n * 3 + ia], fabs(taui[a]));
+                peaks[2 * n * 3 + ia] = pmax(peaks[2 * n * 3 + ia], o.shortfall[a]);
+                peaks[3 * n * 3 + ia] = pmax(peaks[3 * n * 3 + ia], o.wn[a]);
+                if (t >= late_from)
+                    sums[ia] += o.z[a] * o.z[a];
+                nz2 += o.z[a] * o.z[a];
+                nt2 += taui[a] * taui[a];
+            }
+            if (anyv)
+                counts[i] += 1;
+            if (flags[2])
+                counts[n + i] += 1;
+            sums[n * 3 + i * 3 + 0] += nz2;
+            peaks[4 * n * 3 + i * 3] = pmax(peaks[4 * n * 3 + i * 3], sqrt(nz2));
+            sums[n * 3 + i * 3 + 1] += nt2;
+            if (record) {
+                const double *src[12];
+                src[0] = o.x;
+                src[1] = rk;
+                src[2] = o.z;
+                src[3] = o.om;
+                src[4] = taui;
+                src[5] = o.tx;
+                src[6] = o.wn;
+                src[7] = p_hat + 3 * i;
+                src[8] = o.margin;
+                src[9] = qm;
+                src[10] = dqm;
+                src[11] = o.shortfall;
+                for (int r = 0; r < 12; r++) {
+                    double *dst = rec + ((r * rec_k + k) * n + i) * 3;
+                    dst[0] = src[r][0];
+                    dst[1] = src[r][1];
+                    dst[2] = src[r][2];
+                }
+                rec_flags[(0 * rec_k + k) * n + i] = (u8)flags[1];
+                rec_flags[(1 * rec_k + k) * n + i] = (u8)flags[0];
+            }
+            if (i == track) {
+                for (int a = 0; a < 3; a++) {
+                    track_out[k * 3 + a] = xt[a];
+                    track_out[(steps + 1) * 3 + k * 3 + a] = rk[a];
+                }
+            }
+            if (k < steps) {
+                for (int a = 0; a < 3; a++) {
+                    ti[a] = pmin(pmax(taui[a], -lim_plant[a]), lim_plant[a]);
+                    if ((double)k * dtf >= dist_start && t >= t_on[i] && t < t_off[i])
+                        ti[a] = ti[a] + dist[i * 3 + a];
+                }
+                rk4(qi, dqi, ti, dt, substeps, m3s[i], pl);
+                int bad = 0;
+                for (int a = 0; a < 3; a++)
+                    if (!(fabs(qi[a]) <= 1e3 && fabs(dqi[a]) <= 1e4))
+                        bad = 1;
+                if (bad) {
+                    status[i] = k + 1;
+                    break;
+                }
+            }
+        }
+    }
+    free(E);
+    free(same);
+    return 0;
+}

@@ -1,0 +1,201 @@
+"""The C engine (sim_plant/cengine.c through sim_plant.cengine) against the numpy reference.
+
+The same cases as test/test_fast_engine.py, to 1e-9, plus the build: the library is named by
+a hash of its source (a changed source builds a new one) and a missing compiler is an error
+naming it. These tests do not skip: without a C compiler they fail (``.ci/run`` installs gcc
+where it can). The first test builds the library into a per-session cache (about 1 s).
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim_plant import cengine
+from sim_plant.fast import _factor, simulate_batch_fast
+from sim_plant.montecarlo import sample_initial_states
+from sim_plant.safety import _disturbance, draw_feasible, with_limits
+from sim_plant.simulate import simulate, simulate_batch
+
+KEYS = ('x', 'z', 'omega', 'tau', 'tau_x', 'weight_norms', 'p_hat', 'barrier_margin', 'q',
+        'dq', 'shortfall')
+
+
+@pytest.fixture(scope='module', autouse=True)
+def cache(tmp_path_factory):
+    """A private build cache: the tests build the library themselves, never reuse a stale one."""
+    d = tmp_path_factory.mktemp('cengine-cache')
+    mp = pytest.MonkeyPatch()
+    mp.setenv('IBNLF_CACHE_DIR', str(d))
+    mp.setattr(cengine, '_LIB', None)
+    yield d
+    mp.undo()
+
+
+def _agree(a, b, tol=1e-9):
+    for k in KEYS:
+        scale = max(1.0, float(np.max(np.abs(a[k]))))
+        assert np.max(np.abs(a[k] - b[k])) <= tol * scale, (k, np.max(np.abs(a[k] - b[k])))
+    for k in ('violation', 'saturated'):
+        assert np.array_equal(a[k], b[k]), k
+    sa, sb = a['summary'], b['summary']
+    assert sa.keys() == sb.keys()
+    for k, v in sa.items():
+        v, w = np.asarray(v, dtype=float), np.asarray(sb[k], dtype=float)
+        assert np.allclose(v, w, rtol=tol, atol=tol * max(1.0, float(np.max(np.abs(v))))), k
+
+
+def test_paper_one_robot_matches_the_numpy_path(paper):
+    sc = paper.with_duration(2.0)
+    a, b = simulate(sc), simulate(sc, engine='c')
+    _agree(a, b)
+    assert np.array_equal(a['t'], b['t']) and np.array_equal(a['kc'], b['kc'])
+
+
+def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
+    """Grid layout (the factored product over distinct centres), 20 robots: two threads."""
+    sc = tuned.with_duration(0.3)
+    q0, payload, _ = sample_initial_states(sc, 20, seed=4)
+    args = (sc, q0, np.zeros_like(q0), payload)
+    a = simulate_batch(*args, track=7)
+    b = simulate_batch_fast(*args, track=7, engine='c')
+    _agree(a, b)
+    assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
+
+
+def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned):
+    """The study's setting: effort limits of 30, noise, step disturbances; the brake, the
+    allocation and the push-back all act (checked on the reference run): ten times the
+    promised disturbance pushes some runs out of the box."""
+    sc = with_limits(tuned, 30.0, (1e-4, 1e-3), 0.6, seed=2)
+    draws = draw_feasible(sc.with_duration(1.0), 4, seed=2)
+    d = 10.0 * draws['d']                                  # beyond the promise, on purpose
+    args = (sc, draws['q0'], np.zeros_like(draws['q0']), draws['payload'])
+    a = simulate_batch(*args, disturbance=_disturbance(d, draws['t_on'], draws['t_off']),
+                       track=1)
+    b = simulate_batch_fast(*args, step_disturbance=(d, draws['t_on'], draws['t_off']),
+                            track=1, engine='c')
+    assert np.count_nonzero(a['saturated']) > 50 and np.max(a['shortfall']) > 0.0
+    assert np.count_nonzero(a['violation']) > 0                  # the push-back acted
+    _agree(a, b)
+
+
+def test_the_distance_form_of_the_layer_matches_too(tuned):
+    """Random centres: no factoring (one exp per node), the |a - b|^2 form of RBFNetwork."""
+    ctrl = dict(tuned.controller, **{'nn.centers': 'random', 'nn.nodes': 64})
+    sc = type(tuned)(tuned.name, tuned.path, 0.3, ctrl, tuned.plant, tuned.reference)
+    assert not _factor(sc.controller_params.nn.make_centers(), np.arange(12))[0]
+    _agree(simulate_batch(sc, batch=2), simulate_batch_fast(sc, batch=2, engine='c'))
+
+
+def test_what_it_does_not_support_is_refused_by_name(paper):
+    with pytest.raises(NotImplementedError, match="law iblf only, got 'pd'"):
+        simulate_batch_fast(paper, law='pd', engine='c')
+    with pytest.raises(NotImplementedError, match='no lost states or delays'):
+        simulate_batch_fast(paper, delay_steps=2, engine='c')
+    with pytest.raises(ValueError, match="got 'fortran'"):
+        simulate_batch_fast(paper, engine='fortran')
+    moved = type(paper)(paper.name, paper.path, 0.01,
+                        dict(paper.controller, box_center=[0.0, 0.05, 0.0]), paper.plant,
+                        paper.reference)
+    with pytest.raises(NotImplementedError, match=r'centred at the origin, got box_center '
+                                                  r'\[0.0, 0.05, 0.0\]'):
+        simulate_batch_fast(moved, engine='c')
+
+
+def test_a_changed_source_builds_a_new_library(tmp_path, monkeypatch):
+    src = cengine.SOURCE.read_bytes()
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(tmp_path))
+    p1 = cengine.library_path(src)
+    changed = src + b'\n/* changed */\n'
+    p2 = cengine.library_path(changed)
+    assert p1 != p2 and p1.parent == p2.parent == tmp_path
+    cengine.build(changed, p2)
+    assert p2.is_file() and not p1.exists()
+    assert not list(tmp_path.glob('.cengine-*'))           # no temporary left behind
+    # the flags are part of the name too
+    monkeypatch.setattr(cengine, 'FLAGS', cengine.FLAGS + ('-g',))
+    assert cengine.library_path(src) != p1
+    # and library() builds what is missing, into the cache directory
+    monkeypatch.setattr(cengine, 'FLAGS', cengine.FLAGS[:-1])
+    monkeypatch.setattr(cengine, '_LIB', None)
+    lib = cengine.library()
+    assert p1.is_file() and hasattr(lib, 'ibnlf_block')
+
+
+def test_a_missing_compiler_is_an_error_naming_it(tmp_path, monkeypatch, paper):
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(tmp_path))       # nothing built here yet
+    monkeypatch.setenv('IBNLF_CC', str(tmp_path / 'no-such-cc'))
+    monkeypatch.setattr(cengine, '_LIB', None)
+    assert not cengine.available()
+    with pytest.raises(cengine.CompilerNotFoundError, match='no-such-cc.*IBNLF_CC.*gcc'):
+        simulate_batch_fast(paper.with_duration(0.01), engine='c')
+    monkeypatch.setattr(cengine, '_LIB', None)
+
+
+def test_a_compiler_error_names_the_status(tmp_path, monkeypatch):
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(tmp_path))
+    with pytest.raises(cengine.CompileError, match='exited with status 1, expected 0'):
+        cengine.build(b'this is not C', tmp_path / 'bad.so')
+    assert not list(tmp_path.iterdir())
+
+
+def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, cache):
+    env_out = {}
+    for engine in ('numpy', 'c'):
+        out = tmp_path / engine
+        r = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+                            '0.5', '--engine', engine, '--no-figure', '--out', str(out)],
+                           capture_output=True, text=True, timeout=300,
+                           env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+        assert r.returncode == 0, r.stderr
+        assert (out / 'metrics.json').is_file() and not (out / 'figure.png').exists()
+        env_out[engine] = out
+    a = np.load(env_out['numpy'] / 'run.npz')
+    b = np.load(env_out['c'] / 'run.npz')
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        assert a[k].shape == b[k].shape and a[k].dtype == b[k].dtype, k
+        if a[k].dtype == bool:
+            assert np.array_equal(a[k], b[k]), k
+        else:
+            assert np.allclose(a[k], b[k], rtol=0, atol=1e-9 * max(1.0, np.abs(a[k]).max())), k
+    ma = json.loads((env_out['numpy'] / 'metrics.json').read_text())
+    mb = json.loads((env_out['c'] / 'metrics.json').read_text())
+    assert ma.keys() == mb.keys()
+    for k in ma:
+        if k == 'wall_time':
+            continue
+        if isinstance(ma[k], (str, bool)) or ma[k] is None:
+            assert ma[k] == mb[k], k
+        else:
+            assert np.allclose(np.asarray(ma[k], float), np.asarray(mb[k], float),
+                               rtol=1e-9, atol=1e-12, equal_nan=True), k
+
+
+def test_simulate_cli_without_a_compiler_says_what_is_missing(tmp_path):
+    r = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+                        '0.01', '--engine', 'c', '--no-figure', '--out', str(tmp_path / 'o')],
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, 'IBNLF_CACHE_DIR': str(tmp_path),
+                            'IBNLF_CC': '/nonexistent/cc'})
+    assert r.returncode == 2, r.stderr
+    assert "--engine c needs a C compiler: '/nonexistent/cc'" in r.stderr
+
+
+def test_the_c_process_imports_no_heavy_modules(tmp_path, cache):
+    """simulate --engine c --no-figure: no numba, matplotlib, pinocchio, dask or rclpy."""
+    code = ('import sys, runpy; sys.argv = ["simulate", "paper", "--duration", "0.01", '
+            f'"--engine", "c", "--no-figure", "--out", {str(tmp_path)!r}]\n'
+            'try:\n    runpy.run_module("sim_plant.simulate", run_name="__main__")\n'
+            'except SystemExit as e:\n    assert not e.code, e.code\n'
+            'bad = sorted(m for m in sys.modules if m.split(".")[0] in '
+            '("numba", "matplotlib", "pinocchio", "dask", "distributed", "rclpy", "scipy"))\n'
+            'print(bad)')
+    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == '[]'
