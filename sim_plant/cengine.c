@@ -209,30 +209,18 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     const i64 nodes = net->nodes;
     double *ph = p_hat + 3 * i, *omp = om_prev + 3 * i, *dpp = dp_prev + 3 * i;
     double *wn = o->wn;
-    /* forward Euler of (22)-(23) with the previous derivative */
-    if (h > 0.0 && active[i]) {
+    /* forward Euler of (22)-(23) with the previous derivative. The weights are updated in
+       the same pass over the nodes that evaluates the new S and W^T S (one pass instead of
+       _step's two); every element and every sum sees the same operations in the same
+       order as there, so the results are the same to the bit. */
+    int upd = h > 0.0 && active[i];
+    double fw[3] = {1.0, 1.0, 1.0}, ho[3] = {0.0, 0.0, 0.0};
+    if (upd) {
         for (int a = 0; a < 3; a++) {
             double hg = h * gam[a];
-            double fw = 1.0 - hg * sig[a];
-            double ho = hg * omp[a];
-            double acc = 0.0;
-            double *Wa = Wi + a * nodes;
-            for (i64 j = 0; j < nodes; j++) {
-                double w_ = Wa[j] * fw;
-                w_ = w_ - ho * S[j];
-                Wa[j] = w_;
-                acc += w_ * w_;
-            }
-            wn[a] = sqrt(acc);
+            fw[a] = 1.0 - hg * sig[a];
+            ho[a] = hg * omp[a];
             ph[a] = pmax(ph[a] + h * dpp[a], 0.0);
-        }
-    } else {
-        for (int a = 0; a < 3; a++) {
-            double acc = 0.0;
-            const double *Wa = Wi + a * nodes;
-            for (i64 j = 0; j < nodes; j++)
-                acc += Wa[j] * Wa[j];
-            wn[a] = sqrt(acc);
         }
     }
     double x[3], dx[3], J[3][3];
@@ -265,8 +253,6 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
         zk[m] = Z[m] * kin[m];
         zz += zk[m] * zk[m];
     }
-    double ws0 = 0.0, ws1 = 0.0, ws2 = 0.0;
-    const double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
     if (net->factored) {
         /* exp(-sum_m u_m^2) = prod_m exp(-u_m^2): one exp per distinct centre value */
         for (i64 mm = 0; mm < net->nk; mm++) {
@@ -276,8 +262,27 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                 E[mm * net->fwidth + v] = exp(-(u * u));
             }
         }
-        double sj = 1.0;
-        for (i64 j = 0; j < nodes; j++) {
+    }
+    double ws0 = 0.0, ws1 = 0.0, ws2 = 0.0, acc0 = 0.0, acc1 = 0.0, acc2 = 0.0;
+    double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
+    double sj = 1.0;
+    for (i64 j = 0; j < nodes; j++) {
+        double w0 = W0[j], w1 = W1[j], w2 = W2[j];
+        if (upd) {                          /* S[j] is still the previous sample's S */
+            w0 = w0 * fw[0];
+            w0 = w0 - ho[0] * S[j];
+            w1 = w1 * fw[1];
+            w1 = w1 - ho[1] * S[j];
+            w2 = w2 * fw[2];
+            w2 = w2 - ho[2] * S[j];
+            W0[j] = w0;
+            W1[j] = w1;
+            W2[j] = w2;
+        }
+        acc0 += w0 * w0;
+        acc1 += w1 * w1;
+        acc2 += w2 * w2;
+        if (net->factored) {
             /* a node whose centre repeats the previous node's has its product, bit for bit
                (the literal layout: one product for all nodes) */
             if (j == 0 || !net->same[j]) {
@@ -286,13 +291,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                 for (i64 mm = 0; mm < net->nk; mm++)
                     sj *= E[mm * net->fwidth + fj[mm]];
             }
-            S[j] = sj;
-            ws0 += W0[j] * sj;
-            ws1 += W1[j] * sj;
-            ws2 += W2[j] * sj;
-        }
-    } else {
-        for (i64 j = 0; j < nodes; j++) {
+        } else {
             double dot = 0.0;
             const double *ckj = net->ck + j * 12;
             for (i64 mm = 0; mm < net->nk; mm++) {
@@ -300,13 +299,16 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                 dot += zk[m] * ckj[m];
             }
             double d2 = zz - 2.0 * dot + net->ck2[j];
-            double sj = exp(-pmax(d2, 0.0));
-            S[j] = sj;
-            ws0 += W0[j] * sj;
-            ws1 += W1[j] * sj;
-            ws2 += W2[j] * sj;
+            sj = exp(-pmax(d2, 0.0));
         }
+        S[j] = sj;
+        ws0 += w0 * sj;
+        ws1 += w1 * sj;
+        ws2 += w2 * sj;
     }
+    wn[0] = sqrt(acc0);
+    wn[1] = sqrt(acc1);
+    wn[2] = sqrt(acc2);
     double ws[3] = {ws0, ws1, ws2};
     double *tx = o->tx;
     double tw[3];

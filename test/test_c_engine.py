@@ -199,3 +199,16 @@ def test_the_c_process_imports_no_heavy_modules(tmp_path, cache):
                        timeout=300, env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == '[]'
+
+
+def test_the_c_and_numba_kernels_agree_to_the_bit(tuned):
+    """The two compiled engines are the same code: equal to the last bit (where numba is
+    installed; the comparisons above against numpy hold without it)."""
+    pytest.importorskip('numba', reason='the numba engine needs numba: pip install numba')
+    sc = tuned.with_duration(0.3)
+    q0, payload, _ = sample_initial_states(sc, 3, seed=5)
+    args = (sc, q0, np.zeros_like(q0), payload)
+    a = simulate_batch_fast(*args, engine='numba')
+    b = simulate_batch_fast(*args, engine='c')
+    for k in KEYS + ('violation', 'saturated'):
+        assert np.array_equal(a[k], b[k]), k
