@@ -70,7 +70,8 @@ class StudySpec:
     limit: float | None = 100.0
     noise: tuple[float, float] = (1e-4, 1e-3)
     reference: str = 'scenario'
-    compiled: bool = False         # iblf chunks on sim_plant.fast (agrees to ~1e-9)
+    compiled: bool | str = False   # iblf chunks on sim_plant.fast (agrees to ~1e-9):
+    #                                True or 'numba' the numba engine, 'c' the C engine
 
     def __post_init__(self) -> None:
         for name in ('runs', 'chunk'):
@@ -86,6 +87,9 @@ class StudySpec:
             raise ValueError(f'limit must be > 0, got {self.limit!r}')
         if min(self.noise) < 0.0:
             raise ValueError(f'noise must be >= 0, got {list(self.noise)}')
+        if self.compiled not in (False, True, 'numba', 'c'):
+            raise ValueError(f"compiled must be False, True, 'numba' or 'c', got "
+                             f'{self.compiled!r}')
 
     @property
     def chunks(self) -> int:
@@ -177,7 +181,8 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
                                   draws['payload'][sl], progress=progress, record=False,
                                   step_disturbance=(draws['d'][sl], draws['t_on'][sl],
                                                     draws['t_off'][sl]),
-                                  track=0 if index == 0 else None, timing=True)
+                                  track=0 if index == 0 else None, timing=True,
+                                  engine='c' if spec.compiled == 'c' else 'numba')
     else:
         log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
                              draws['payload'][sl], progress=progress, record=False,
@@ -499,8 +504,12 @@ def main(argv=None) -> int:
                     help='--engine dask: the scheduler of an existing cluster, e.g. '
                          'tcp://10.0.0.5:8786 (default: a local cluster on 127.0.0.1)')
     ap.add_argument('--compiled', action='store_true',
-                    help='run the iblf chunks on the compiled engine (numba; agrees with the '
-                         'numpy path to about 1e-9)')
+                    help='run the iblf chunks on the compiled engine (numba unless '
+                         '--compiled-engine says otherwise; agrees with the numpy path to '
+                         'about 1e-9)')
+    ap.add_argument('--compiled-engine', choices=('numba', 'c'), default=None,
+                    help='the compiled engine of the iblf chunks (implies --compiled): numba '
+                         '(default) or c (built by the system C compiler)')
     a = ap.parse_args(argv)
     laws = [s.strip() for s in a.laws.split(',') if s.strip()]
     bad = [k for k in laws if k not in LAWS]
@@ -512,7 +521,9 @@ def main(argv=None) -> int:
         if a.limit is None and is_rrp(load_scenario(a.scenario)):
             a.limit = DEFAULT_LIMIT
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
-                         tuple(a.noise), a.reference, a.compiled)
+                         tuple(a.noise), a.reference,
+                         'c' if a.compiled_engine == 'c' else bool(a.compiled
+                                                                   or a.compiled_engine))
         sc = study_scenario(spec)
     except (ScenarioError, ValueError) as exc:
         print(f'study: {exc}', file=sys.stderr)

@@ -212,3 +212,26 @@ def test_the_c_and_numba_kernels_agree_to_the_bit(tuned):
     b = simulate_batch_fast(*args, engine='c')
     for k in KEYS + ('violation', 'saturated'):
         assert np.array_equal(a[k], b[k]), k
+
+
+def test_study_chunks_on_the_c_engine_match_the_numpy_path():
+    from sim_plant.study import StudySpec, run_chunk
+    base = dict(scenario='tuned', runs=3, chunk=3, duration=0.3, limit=30.0)
+    a = run_chunk(StudySpec(**base), 'iblf', 0)
+    b = run_chunk(StudySpec(**base, compiled='c'), 'iblf', 0)
+    assert a.keys() == b.keys()
+    for k in a:
+        if k != 'step_seconds':
+            assert np.allclose(a[k], b[k], rtol=1e-9, atol=1e-12), k
+    with pytest.raises(ValueError, match="'numba' or 'c', got 'fortran'"):
+        StudySpec(**base, compiled='fortran')
+
+
+def test_study_cli_takes_the_compiled_engine(tmp_path, cache):
+    r = subprocess.run([sys.executable, '-m', 'sim_plant.study', 'tuned', '--laws', 'iblf',
+                        '--runs', '2', '--chunk', '2', '--duration', '0.05',
+                        '--compiled-engine', 'c', '--out', str(tmp_path / 's')],
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / 's' / 'study.json').read_text())['compiled'] == 'c'
