@@ -355,10 +355,18 @@ def bench_fast(quick: bool) -> dict:
         t0 = time.perf_counter()
         log = simulate_batch_fast(*args, record=False, timing=True)
         fast_runs.append(time.perf_counter() - t0)
+    simulate_batch_fast(tuned.with_duration(0.01), q0, np.zeros_like(q0), pay, record=False,
+                        engine='c')                   # build the library, or load it
+    c_runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        simulate_batch_fast(*args, record=False, engine='c')
+        c_runs.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     simulate_batch(*args, record=False)
     numpy_s = time.perf_counter() - t0
     fast_rate = steps / float(np.median(fast_runs))
+    c_rate = steps / float(np.median(c_runs))
     numpy_rate = steps / numpy_s
     per_block = log['summary']['step_seconds'] / n         # one robot-step, per block
     from ibnlf_ros.core.rbf import RBFNetwork
@@ -382,7 +390,9 @@ def bench_fast(quick: bool) -> dict:
         'scenario': 'tuned', 'robots': n, 'rbf_nodes': tuned.controller_params.nn.nodes,
         'sim_seconds': dur, 'warm_up_s': warm,
         'numba_robot_steps_per_second': fast_rate, 'numba_runs_s': fast_runs,
+        'c_robot_steps_per_second': c_rate, 'c_runs_s': c_runs,
         'numpy_robot_steps_per_second': numpy_rate, 'ratio_numba_to_numpy': fast_rate / numpy_rate,
+        'ratio_c_to_numpy': c_rate / numpy_rate,
         'numba_robot_step_us': stats(per_block), 'target_robot_steps_per_second': 300000,
         'rbf_factored': use, 'flops_per_robot_step': flops, 'bytes_per_robot_step': nbytes,
         'achieved_gflops': fast_rate * flops / 1e9,
@@ -390,25 +400,54 @@ def bench_fast(quick: bool) -> dict:
         'numpy_copy_gbytes_per_second': stream, **peak}
     if peak.get('peak_gflops'):
         batched['share_of_peak'] = batched['achieved_gflops'] / peak['peak_gflops']
-    # the whole process: simulate paper --duration 10 --no-figure, numpy against numba
+    # the whole process: simulate paper --duration 10 --no-figure, numpy, numba and C, in
+    # rounds (one of each per round, so that a change of load hits all three alike), after
+    # one warm-up run of each that fills the caches: numba's kernels, the C library and the
+    # bytecode (PYTHONDONTWRITEBYTECODE, if the caller's environment sets it, is dropped
+    # for these processes, as a user's shell does not set it: without it every process
+    # compiles the project's modules from source, 30-60 ms)
     whole = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        def run(engine):
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
-                            '2' if quick else '10', '--out', f'{tmp}/{engine}', '--no-figure',
-                            '--engine', engine], cwd=ROOT, check=True, capture_output=True)
-            return time.perf_counter() - t0
-        run('numba')                                      # the warm-up run (JIT cache)
-        whole['numba_s'] = [run('numba') for _ in range(3)]
-        whole['numpy_s'] = [run('numpy') for _ in range(1 if quick else 2)]
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONDONTWRITEBYTECODE'}
+    sim_s = 2.0 if quick else 10.0
+
+    def timed(argv, e=env):
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, '-c', 'import numpy, numba, yaml'], check=True)
-        whole['python_numpy_numba_import_s'] = time.perf_counter() - t0
-    whole['ratio_numpy_to_numba'] = float(np.median(whole['numpy_s'])
-                                          / np.median(whole['numba_s']))
+        subprocess.run(argv, cwd=ROOT, check=True, capture_output=True, env=e)
+        return time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        def run(engine, e=env, seconds=sim_s):
+            return timed([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+                          f'{seconds:g}', '--out', f'{tmp}/{engine}', '--no-figure',
+                          '--engine', engine], e)
+        run('numba')                                      # the warm-up runs
+        run('c')
+        run('numpy', seconds=0.1)
+        rounds = 1 if quick else 3
+        for key in ('numpy_s', 'numba_s', 'c_s'):
+            whole[key] = []
+        for _ in range(rounds):
+            whole['numpy_s'].append(run('numpy'))
+            whole['numba_s'].append(run('numba'))
+            whole['c_s'].append(run('c'))
+        whole['c_s'] += [run('c') for _ in range(2)]
+        # what any such process pays before it simulates: the floor of the C figure
+        py = sys.executable
+        whole['python_numpy_numba_import_s'] = timed([py, '-c', 'import numpy, numba, yaml'])
+        for key, code in (('python_start_s', 'pass'), ('python_numpy_import_s', 'import numpy'),
+                          ('python_import_sim_plant_simulate_s', 'import sim_plant.simulate')):
+            whole[key] = float(np.median([timed([py, '-c', code]) for _ in range(5)]))
+    med = {k: float(np.median(whole[k])) for k in ('numpy_s', 'numba_s', 'c_s')}
+    whole['median_s'] = med
+    whole['ratio_numpy_to_numba'] = med['numpy_s'] / med['numba_s']
+    whole['ratio_numpy_to_c'] = med['numpy_s'] / med['c_s']
+    whole['ratio_numba_to_c'] = med['numba_s'] / med['c_s']
+    # the best any process importing numpy and the project could do: no work at all
+    whole['ratio_numpy_to_import_floor'] = (med['numpy_s']
+                                            / whole['python_import_sim_plant_simulate_s'])
     whole['target_ratio'] = 20.0
-    whole['sim_seconds'] = 2.0 if quick else 10.0
+    whole['sim_seconds'] = sim_s
+    whole['bytecode_caches'] = True
     return {'batched': batched, 'simulate_paper_whole_process': whole}
 
 
@@ -842,7 +881,7 @@ def main(argv=None) -> int:
         progress('offline simulation and batched Monte Carlo')
         out['offline'] = bench_offline(a.quick)
     if 'fast' in want:
-        progress('compiled engine (numba) beside the numpy path')
+        progress('compiled engines (numba, C) beside the numpy path')
         out['fast_engine'] = bench_fast(a.quick)
     rate = None
     if 'pingpong' in want or 'lockstep' in want:
