@@ -7,9 +7,9 @@ the log for both. Why C through ctypes: a process that runs one simulation pays 
 import and the load of its cached kernels (0.7 s together) before it computes anything; a
 shared library built once loads in a few milliseconds, and ctypes comes with Python.
 
-The library is built on first use with ``$IBNLF_CC`` (else ``$CC``, else ``cc``) and
-``-O2 -shared -fPIC -ffp-contract=off`` (IEEE arithmetic as numpy's: no -ffast-math, no
-fused multiply-adds, so the results match the numpy path to 1e-9) into
+The library is built on first use with ``$IBNLF_CC`` (else ``$CC``, else ``cc`` or
+``gcc``) and ``-O2 -shared -fPIC -ffp-contract=off`` (IEEE arithmetic as numpy's: no
+-ffast-math, no fused multiply-adds, so the results match the numpy path to 1e-9) into
 ``$IBNLF_CACHE_DIR``, else ``$XDG_CACHE_HOME/ibnlf_ros``, else ``~/.cache/ibnlf_ros``, named
 by a hash of the source, the compiler and the flags: a changed source builds a new library.
 The build writes a temporary file in that directory and renames it into place, so two
@@ -75,6 +75,8 @@ def _find_compiler() -> str:
     import shutil
     cc = compiler()
     path = shutil.which(cc)
+    if path is None and cc == 'cc':       # no compiler named: gcc where cc is not linked
+        path = shutil.which('gcc')
     if path is None:
         how = ('IBNLF_CC' if os.environ.get('IBNLF_CC') else
                'CC' if os.environ.get('CC') else 'the default')
@@ -132,7 +134,11 @@ def library() -> ctypes.CDLL:
         path = library_path(source)
         if not path.is_file():
             build(source, path)
-        lib = ctypes.CDLL(str(path))
+        try:
+            lib = ctypes.CDLL(str(path))
+        except OSError:                    # not loadable here (a home shared by other
+            build(source, path)            # machines): build it again, once
+            lib = ctypes.CDLL(str(path))
         f = lib.ibnlf_block
         f.restype = ctypes.c_int
         f.argtypes = ([_I64] * 5 + [_P] * 11 + [_I64] + [_P] * 3 + [_I64] * 2 + [_P]
