@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 import pytest
+from engine_check import KEYS, agree
 
 from sim_plant import cengine
 from sim_plant.fast import _factor, simulate_batch_fast
@@ -20,38 +21,11 @@ from sim_plant.montecarlo import sample_initial_states
 from sim_plant.safety import _disturbance, draw_feasible, with_limits
 from sim_plant.simulate import simulate, simulate_batch
 
-KEYS = ('x', 'z', 'omega', 'tau', 'tau_x', 'weight_norms', 'p_hat', 'barrier_margin', 'q',
-        'dq', 'shortfall')
-
-
-@pytest.fixture(scope='module', autouse=True)
-def cache(tmp_path_factory):
-    """A private build cache: the tests build the library themselves, never reuse a stale one."""
-    d = tmp_path_factory.mktemp('cengine-cache')
-    mp = pytest.MonkeyPatch()
-    mp.setenv('IBNLF_CACHE_DIR', str(d))
-    mp.setattr(cengine, '_LIB', None)
-    yield d
-    mp.undo()
-
-
-def _agree(a, b, tol=1e-9):
-    for k in KEYS:
-        scale = max(1.0, float(np.max(np.abs(a[k]))))
-        assert np.max(np.abs(a[k] - b[k])) <= tol * scale, (k, np.max(np.abs(a[k] - b[k])))
-    for k in ('violation', 'saturated'):
-        assert np.array_equal(a[k], b[k]), k
-    sa, sb = a['summary'], b['summary']
-    assert sa.keys() == sb.keys()
-    for k, v in sa.items():
-        v, w = np.asarray(v, dtype=float), np.asarray(sb[k], dtype=float)
-        assert np.allclose(v, w, rtol=tol, atol=tol * max(1.0, float(np.max(np.abs(v))))), k
-
 
 def test_paper_one_robot_matches_the_numpy_path(paper):
     sc = paper.with_duration(2.0)
     a, b = simulate(sc), simulate(sc, engine='c')
-    _agree(a, b)
+    agree(a, b)
     assert np.array_equal(a['t'], b['t']) and np.array_equal(a['kc'], b['kc'])
 
 
@@ -62,7 +36,7 @@ def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
     args = (sc, q0, np.zeros_like(q0), payload)
     a = simulate_batch(*args, track=7)
     b = simulate_batch_fast(*args, track=7, engine='c')
-    _agree(a, b)
+    agree(a, b)
     assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
 
 
@@ -80,7 +54,7 @@ def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned
                             track=1, engine='c')
     assert np.count_nonzero(a['saturated']) > 50 and np.max(a['shortfall']) > 0.0
     assert np.count_nonzero(a['violation']) > 0                  # the push-back acted
-    _agree(a, b)
+    agree(a, b)
 
 
 def test_the_distance_form_of_the_layer_matches_too(tuned):
@@ -88,7 +62,7 @@ def test_the_distance_form_of_the_layer_matches_too(tuned):
     ctrl = dict(tuned.controller, **{'nn.centers': 'random', 'nn.nodes': 64})
     sc = type(tuned)(tuned.name, tuned.path, 0.3, ctrl, tuned.plant, tuned.reference)
     assert not _factor(sc.controller_params.nn.make_centers(), np.arange(12))[0]
-    _agree(simulate_batch(sc, batch=2), simulate_batch_fast(sc, batch=2, engine='c'))
+    agree(simulate_batch(sc, batch=2), simulate_batch_fast(sc, batch=2, engine='c'))
 
 
 def test_what_it_does_not_support_is_refused_by_name(paper):

@@ -1,7 +1,7 @@
 """The compiled engine (sim_plant.fast) against the numpy reference, to 1e-9.
 
 The first test in a clean checkout compiles the kernels (about 20 s on the 2-core CI machine;
-numba caches them on disk next to sim_plant/fast.py, so later runs load them in ~0.3 s).
+numba caches them on disk next to sim_plant/fast_numba.py, so later runs load them in ~0.3 s).
 """
 
 import subprocess
@@ -12,31 +12,18 @@ import pytest
 
 pytest.importorskip('numba', reason='the compiled engine needs numba: pip install numba')
 
+from engine_check import agree  # noqa: E402
+
 from sim_plant.fast import simulate_batch_fast  # noqa: E402
 from sim_plant.montecarlo import sample_initial_states  # noqa: E402
 from sim_plant.safety import _disturbance, draw_feasible, with_limits  # noqa: E402
 from sim_plant.simulate import simulate, simulate_batch  # noqa: E402
 
-KEYS = ('x', 'z', 'omega', 'tau', 'tau_x', 'weight_norms', 'p_hat', 'barrier_margin', 'q',
-        'dq', 'shortfall')
-
-
-def _agree(a, b, tol=1e-9):
-    for k in KEYS:
-        scale = max(1.0, float(np.max(np.abs(a[k]))))
-        assert np.max(np.abs(a[k] - b[k])) <= tol * scale, (k, np.max(np.abs(a[k] - b[k])))
-    for k in ('violation', 'saturated'):
-        assert np.array_equal(a[k], b[k]), k
-    sa, sb = a['summary'], b['summary']
-    for k, v in sa.items():
-        v, w = np.asarray(v, dtype=float), np.asarray(sb[k], dtype=float)
-        assert np.allclose(v, w, rtol=tol, atol=tol * max(1.0, float(np.max(np.abs(v))))), k
-
 
 def test_paper_one_robot_matches_the_numpy_path(paper):
     sc = paper.with_duration(0.3)
     a, b = simulate(sc), simulate(sc, engine='numba')
-    _agree(a, b)
+    agree(a, b)
     assert np.array_equal(a['t'], b['t'])
 
 
@@ -44,7 +31,7 @@ def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
     sc = tuned.with_duration(0.3)
     q0, payload, _ = sample_initial_states(sc, 3, seed=4)
     args = (sc, q0, np.zeros_like(q0), payload)
-    _agree(simulate_batch(*args), simulate_batch_fast(*args))
+    agree(simulate_batch(*args), simulate_batch_fast(*args))
 
 
 def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned):
@@ -59,7 +46,7 @@ def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned
     b = simulate_batch_fast(*args, step_disturbance=(d, draws['t_on'], draws['t_off']),
                             track=1)
     assert np.count_nonzero(a['saturated']) > 50 and np.max(a['shortfall']) > 0.0
-    _agree(a, b)
+    agree(a, b)
 
 
 def test_what_it_does_not_support_is_refused_by_name(paper):
