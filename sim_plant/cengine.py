@@ -23,8 +23,11 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import shutil
 import sys
 from pathlib import Path
+
+import numpy as np
 
 __all__ = ['CompilerNotFoundError', 'CompileError', 'library', 'library_path', 'available',
            'block', 'FLAGS', 'SOURCE']
@@ -59,7 +62,11 @@ def library_path(source: bytes | None = None) -> Path:
     if source is None:
         source = _read_source()
     h = hashlib.sha256(source)
-    h.update('\0'.join((compiler(),) + FLAGS + LIBS + (sys.platform,)).encode())
+    cc = compiler()
+    # the machine and the compiler binary as well: a home shared by machines of another
+    # architecture, or a compiler upgraded in place, gets its own library
+    h.update('\0'.join((cc, shutil.which(cc) or '', os.uname().machine) + FLAGS + LIBS
+                       + (sys.platform,)).encode())
     return cache_dir() / f'cengine-{h.hexdigest()[:20]}.so'
 
 
@@ -72,7 +79,6 @@ def _read_source() -> bytes:
 
 
 def _find_compiler() -> str:
-    import shutil
     cc = compiler()
     path = shutil.which(cc)
     if path is None and cc == 'cc':       # no compiler named: gcc where cc is not linked
@@ -92,8 +98,13 @@ def build(source: bytes, target: Path) -> Path:
     import subprocess
     import tempfile
     cc = _find_compiler()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix='.cengine-', suffix='.so', dir=target.parent)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix='.cengine-', suffix='.so', dir=target.parent)
+    except OSError as exc:
+        raise CompileError(f'the C engine\'s build cache {target.parent} is not writable '
+                           f'({exc}); expected a writable directory: set IBNLF_CACHE_DIR or '
+                           f'XDG_CACHE_HOME') from None
     os.close(fd)
     try:
         # compile the source given (the bytes that were hashed), through a private copy
@@ -160,6 +171,10 @@ def available() -> bool:
 
 
 def _ptr(a) -> int:
+    # the kernels index raw C-ordered memory: anything else would be read wrongly
+    if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64, np.uint8, np.bool_)):
+        raise ValueError(f'the C engine needs C-contiguous float64/int64/bool arrays, got '
+                         f'{a.dtype} with strides {a.strides} for shape {a.shape}')
     return a.ctypes.data
 
 
@@ -187,12 +202,18 @@ def block(st, k0: int, nb: int, nq, nv) -> None:
         rcs = [None] * threads
 
         def part(j):
-            rcs[j] = f(k0, nb, st.steps, st.dt_ns, n, *common, cuts[j], cuts[j + 1])
+            try:
+                rcs[j] = f(k0, nb, st.steps, st.dt_ns, n, *common, cuts[j], cuts[j + 1])
+            except BaseException as exc:          # handed to the caller below
+                rcs[j] = exc
         ts = [threading.Thread(target=part, args=(j,)) for j in range(threads)]
         for t in ts:
             t.start()
         for t in ts:
             t.join()
+    for rc in rcs:
+        if isinstance(rc, BaseException):
+            raise rc
     if any(rc != 0 for rc in rcs):
         raise MemoryError(f'the C engine could not allocate its scratch of '
                           f'{st.fval.size} doubles (status {rcs}, expected 0)')

@@ -112,9 +112,12 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         q0s, dq0s = cfg.initial_state()
         n = batch or 1
         q0, dq0 = np.tile(q0s, (n, 1)), np.tile(dq0s, (n, 1))
-    q = np.array(np.atleast_2d(q0), dtype=float)
+    q = np.array(np.atleast_2d(q0), dtype=float, order='C')
     n = q.shape[0]
-    dq = np.zeros_like(q) if dq0 is None else np.array(np.atleast_2d(dq0), dtype=float)
+    dq = (np.zeros_like(q) if dq0 is None
+          else np.array(np.atleast_2d(dq0), dtype=float, order='C'))
+    if q.shape != (n, 3) or dq.shape != q.shape:
+        raise ValueError(f'q0 and dq0 must both be (N, 3), got {q.shape} and {dq.shape}')
     dyn = RRPDynamics(cfg.dynamics, None if payloads is None else np.asarray(payloads, float))
     m3s = np.broadcast_to(np.asarray(dyn.m3, dtype=float), (n,)).copy()
     pl = np.array([dyn.m2, dyn.I1, dyn.I2, dyn.l1, dyn.fv, dyn.fc, dyn.eps, dyn.g, cfg.dt])

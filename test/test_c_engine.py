@@ -22,6 +22,17 @@ from sim_plant.safety import _disturbance, draw_feasible, with_limits
 from sim_plant.simulate import simulate, simulate_batch
 
 
+@pytest.fixture(scope='module', autouse=True)
+def c_cache(tmp_path_factory):
+    """A private build cache: the tests build the library themselves, never reuse a stale one."""
+    d = tmp_path_factory.mktemp('cengine-cache')
+    mp = pytest.MonkeyPatch()
+    mp.setenv('IBNLF_CACHE_DIR', str(d))
+    mp.setattr(cengine, '_LIB', None)
+    yield d
+    mp.undo()
+
+
 def test_paper_one_robot_matches_the_numpy_path(paper):
     sc = paper.with_duration(2.0)
     a, b = simulate(sc), simulate(sc, engine='c')
@@ -117,14 +128,14 @@ def test_a_compiler_error_names_the_status(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())
 
 
-def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, cache):
+def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, c_cache):
     env_out = {}
     for engine in ('numpy', 'c'):
         out = tmp_path / engine
         r = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
                             '0.5', '--engine', engine, '--no-figure', '--out', str(out)],
                            capture_output=True, text=True, timeout=300,
-                           env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+                           env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
         assert r.returncode == 0, r.stderr
         assert (out / 'metrics.json').is_file() and not (out / 'figure.png').exists()
         env_out[engine] = out
@@ -160,7 +171,7 @@ def test_simulate_cli_without_a_compiler_says_what_is_missing(tmp_path):
     assert "--engine c needs a C compiler: '/nonexistent/cc'" in r.stderr
 
 
-def test_the_c_process_imports_no_heavy_modules(tmp_path, cache):
+def test_the_c_process_imports_no_heavy_modules(tmp_path, c_cache):
     """simulate --engine c --no-figure: no numba, matplotlib, pinocchio, dask or rclpy."""
     code = ('import sys, runpy; sys.argv = ["simulate", "paper", "--duration", "0.01", '
             f'"--engine", "c", "--no-figure", "--out", {str(tmp_path)!r}]\n'
@@ -170,7 +181,7 @@ def test_the_c_process_imports_no_heavy_modules(tmp_path, cache):
             '("numba", "matplotlib", "pinocchio", "dask", "distributed", "rclpy", "scipy"))\n'
             'print(bad)')
     r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                       timeout=300, env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+                       timeout=300, env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == '[]'
 
@@ -201,11 +212,34 @@ def test_study_chunks_on_the_c_engine_match_the_numpy_path():
         StudySpec(**base, compiled='fortran')
 
 
-def test_study_cli_takes_the_compiled_engine(tmp_path, cache):
+def test_study_cli_takes_the_compiled_engine(tmp_path, c_cache):
     r = subprocess.run([sys.executable, '-m', 'sim_plant.study', 'tuned', '--laws', 'iblf',
                         '--runs', '2', '--chunk', '2', '--duration', '0.05',
                         '--compiled-engine', 'c', '--out', str(tmp_path / 's')],
                        capture_output=True, text=True, timeout=300,
-                       env={**os.environ, 'IBNLF_CACHE_DIR': str(cache)})
+                       env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / 's' / 'study.json').read_text())['compiled'] == 'c'
+
+
+def test_a_column_major_or_misshapen_start_is_read_right_or_refused(tuned):
+    """The kernels index raw C-ordered memory: a Fortran-ordered q0 must give the same run."""
+    sc = tuned.with_duration(0.05)
+    q0, payload, _ = sample_initial_states(sc, 3, seed=4)
+    a = simulate_batch_fast(sc, q0, np.zeros_like(q0), payload, engine='c')
+    b = simulate_batch_fast(sc, np.asfortranarray(q0), np.asfortranarray(np.zeros_like(q0)),
+                            payload, engine='c')
+    agree(a, b, tol=0.0)
+    with pytest.raises(ValueError, match=r'q0 and dq0 must both be \(N, 3\), got \(3, 3\) and '
+                                         r'\(1, 3\)'):
+        simulate_batch_fast(sc, q0, np.zeros((1, 3)), payload, engine='c')
+
+
+def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
+    # a cache "directory" under a regular file cannot be made, whoever runs the test
+    blocker = tmp_path / 'a-file'
+    blocker.write_text('')
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(blocker / 'cache'))
+    monkeypatch.setattr(cengine, '_LIB', None)
+    with pytest.raises(cengine.CompileError, match='is not writable .* IBNLF_CACHE_DIR'):
+        cengine.library()
