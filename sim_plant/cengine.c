@@ -373,10 +373,6 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                 ft[1] = ft[1] - c_ * n1;
                 ft[2] = ft[2] - c_ * n2;
             }
-            if (boxb[1] != 0.0 || boxb[2] != 0.0) {   /* wall and box brake at once */
-                ft[1] = 0.0;
-                ft[2] = 0.0;
-            }
         }
         for (int j = 0; j < 3; j++) {
             ts[j] = ((brake[0] - phi[0]) * J[0][j] + (brake[1] - phi[1]) * J[1][j]

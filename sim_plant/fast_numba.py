@@ -307,9 +307,6 @@ def _step(i, qm, dqm, xd, dxd, ddxd, h, W, p_hat, S_prev, om_prev, dp_prev, acti
             if c_ < 0.0:
                 ft[1] = ft[1] - c_ * n1
                 ft[2] = ft[2] - c_ * n2
-            if boxb[1] != 0.0 or boxb[2] != 0.0:      # wall and box brake at once
-                ft[1] = 0.0
-                ft[2] = 0.0
         for j in range(3):
             ts[j] = ((brake[0] - phi[0]) * J[0, j] + (brake[1] - phi[1]) * J[1, j]
                      + (brake[2] - phi[2]) * J[2, j]) + spin[j]

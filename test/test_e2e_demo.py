@@ -164,11 +164,14 @@ def test_analyze_compares_an_iblf_bag_with_a_blf_bag_recorded_through_the_nodes(
     d['ibnlf_controller']['ros__parameters']['law'] = 'blf'
     path = tmp_path / 'paper-blf.yaml'
     path.write_text(yaml.safe_dump(d))
-    env = Procs(tmp_path, new_domain()).env
+    procs = Procs(tmp_path, new_domain())
+    env = procs.env
     out = tmp_path / 'blf'
-    r = subprocess.run([str(LIB / 'demo'), '--scenario', str(path), '--out', str(out)],
-                       env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    try:                     # a demo that hangs is stopped (SIGINT: it stops its nodes)
+        procs.start('demo', 'demo', '--scenario', str(path), '--out', str(out))
+        assert procs.wait('demo', 600) == 0, procs.log('demo')[-3000:]
+    finally:
+        procs.stop_all()
     run = load_run(out / 'bag')
     sim = simulate_batch(load_scenario(str(path)), law='blf')
     assert run['t'].size == sim['t'].size == 3001

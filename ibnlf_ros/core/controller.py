@@ -38,8 +38,8 @@ Actuator limits (``saturation``; SPEC section 8, issue 11). The paper's law assu
 effort. Here the command is split into a safety part tau_s = J^T (-phi + brake) and the
 tracking rest tau_t; tau_s is realised exactly while it fits the per-joint limits L_j and
 tracking is shortened along its own direction by the largest factor the limits allow; while
-a brake acts, tracking first loses its components against that brake (``yield_to_safety``:
-the untrained tracking law could otherwise cancel the brake). The
+the box brake or the keep-out wall acts, tracking first loses its components against it
+(``yield_to_safety``: the untrained tracking law could otherwise cancel the brake). The
 brake is a closed-form safety filter for the box: a square-root barrier on the approach speed,
 v_i <= sqrt(2 a (kc_i - |x_i|)) with a = 0.2 min_j L_j / safety_mass (Fisher and Annaswamy,
 arXiv:2409.19352, for integrators under input saturation), plus a stiff wall in the last 5 %

@@ -183,11 +183,15 @@ def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
     brake or the wall acts, with the sign it pushes), ``keep`` (N, 3) the keep-out force
     (``keep_out_force``: along the outward normal n where it acts) or None. On a braked axis
     a tracking component pushing the other way is dropped; against the keep-out wall the
-    inward radial component min(n . f_t, 0) n is removed; when the wall and a box brake on
-    x2 or x3 act at once (opposite pushes in the plane of the cylinder), the tracking force
-    loses its whole (x2, x3) part, the one point of that plane admissible for both whatever
-    their directions. Each case is the exact Euclidean projection onto what the acting
-    barriers admit, but the last, which is conservative. So the task force realised,
+    inward radial component min(n . f_t, 0) n is removed, after the box axes. Each alone is
+    the exact Euclidean projection onto what the acting barriers admit. When the wall and a
+    box brake on x2 or x3 act at once, the wall's projection comes last and may hand back a
+    component against that box brake: the wall wins. In the safety study that happens in 40 %
+    of the runs, nearly always with the box brake braking a fast approach far from its face
+    (h ~ 0.9 m) while the wall is centimetres away; giving the plane to the box instead
+    (clamping again), or dropping tracking in that plane, each let one run in 1000 cross by
+    1e-5 to 2e-4 kc (seed 1, run 759), this form none. So, but for that case, the task force
+    realised,
     f_s + sigma f_t, never has less along a barrier's push than the barrier asked for: the
     projection form of a safety filter (a CBF-QP with one active constraint has this closed
     form; Ames et al., IEEE TAC 2017). Without it the tracking law, whose NN has not yet
@@ -203,12 +207,6 @@ def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
             n = keep / np.where(acting, kn, 1.0)[:, None]
             c = np.einsum('ni,ni->n', n, f)
             f = f - np.where(acting & (c < 0.0), c, 0.0)[:, None] * n
-            # the wall and a box brake on x2 or x3 at once push opposite ways in the plane of
-            # the cylinder: there tracking gets nothing in that plane (x1 is separate)
-            coupled = acting & ((box[:, 1] != 0.0) | (box[:, 2] != 0.0))
-            if coupled.any():
-                f = f.copy()
-                f[coupled, 1:] = 0.0
     return f
 
 
