@@ -204,9 +204,12 @@ def kernel(engine: str):
     raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
 
 
-def run(st: SimpleNamespace, block, progress=None, timing: bool = False):
+def run(st: SimpleNamespace, block, progress=None, timing: bool = False,
+        freeze_diverged: bool = False):
     """Advance the prepared run ``st`` over all its samples with ``block`` (``kernel``),
-    BLOCK samples per call; returns the wall time per sample of each block when ``timing``."""
+    BLOCK samples per call; returns the wall time per sample of each block when ``timing``.
+    A run whose plant diverges raises, or with ``freeze_diverged`` is left where it was (the
+    kernels skip it from then on) and flagged by ``finish``."""
     cfg, n, steps = st.cfg, st.n, st.steps
     sq, sv = cfg.noise
     # the plant's generator (numpy.random is imported only for a run that has noise)
@@ -227,7 +230,7 @@ def run(st: SimpleNamespace, block, progress=None, timing: bool = False):
         block(st, k0, nb, nq, nv)
         if timing:
             step_seconds[k0:k0 + nb] = (time.perf_counter() - t0) / nb
-        if np.any(st.status):
+        if np.any(st.status) and not freeze_diverged:
             i = int(np.flatnonzero(st.status)[0])
             raise PlantDivergedError(
                 f'plant state diverged at t = {st.status[i] * cfg.dt:.6f} s (run {i}): q = '
@@ -238,7 +241,7 @@ def run(st: SimpleNamespace, block, progress=None, timing: bool = False):
     return step_seconds
 
 
-def finish(st: SimpleNamespace, step_seconds=None) -> dict:
+def finish(st: SimpleNamespace, step_seconds=None, freeze_diverged: bool = False) -> dict:
     """The log and summary of ``simulate_batch`` from a run ``run`` has advanced."""
     counts, peaks, sums, n, steps = st.counts, st.peaks, st.sums, st.n, st.steps
     summary = {'violations': counts[0].copy(), 'max_abs_x_over_kc': peaks[0],
@@ -253,6 +256,9 @@ def finish(st: SimpleNamespace, step_seconds=None) -> dict:
         summary['track_x_ref'] = st.track_out[1]
     if step_seconds is not None:
         summary['step_seconds'] = step_seconds
+    if freeze_diverged:            # as simulate_batch(freeze_diverged=True): which and when
+        summary['diverged'] = st.status != 0
+        summary['diverged_at'] = np.where(st.status != 0, st.status * st.cfg.dt, np.nan)
     log = {}
     if st.record:
         keys = ('x', 'x_ref', 'z', 'omega', 'tau', 'tau_x', 'weight_norms', 'p_hat',
@@ -271,14 +277,17 @@ def simulate_batch_fast(sc, q0=None, dq0=None, payloads=None, batch=None, progre
                         record: bool = True, disturbance=None, drop_every: int = 0,
                         delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
                         timing: bool = False, step_disturbance=None,
-                        engine: str = 'numba') -> dict:
+                        engine: str = 'numba', freeze_diverged: bool = False) -> dict:
     """``simulate_batch`` compiled (see the module docstring for what is supported).
 
     ``step_disturbance`` = (d (N, 3), t_on (N,), t_off (N,)) is the per-run disturbance of
     the safety and study draws (d while t_on <= t < t_off); a general callable
     ``disturbance`` is not supported here. ``engine``: 'numba' or 'c' (``ENGINES``).
+    ``freeze_diverged``: a diverging run is skipped from then on and flagged in
+    ``summary['diverged']`` / ``['diverged_at']`` instead of raising (its summary stops
+    there; the numpy path holds it at its last plausible state and goes on counting).
     """
     block = kernel(engine)
     st = prepare(sc, q0, dq0, payloads, batch, record, disturbance, drop_every, delay_steps,
                  law, track, step_disturbance)
-    return finish(st, run(st, block, progress, timing))
+    return finish(st, run(st, block, progress, timing, freeze_diverged), freeze_diverged)

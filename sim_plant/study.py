@@ -182,7 +182,8 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
                                   step_disturbance=(draws['d'][sl], draws['t_on'][sl],
                                                     draws['t_off'][sl]),
                                   track=0 if index == 0 else None, timing=True,
-                                  engine='c' if spec.compiled == 'c' else 'numba')
+                                  engine='c' if spec.compiled == 'c' else 'numba',
+                                  freeze_diverged=True)
     else:
         log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
                              draws['payload'][sl], progress=progress, record=False,

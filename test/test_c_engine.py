@@ -243,3 +243,24 @@ def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(cengine, '_LIB', None)
     with pytest.raises(cengine.CompileError, match='is not writable .* IBNLF_CACHE_DIR'):
         cengine.library()
+
+
+@pytest.mark.parametrize('engine', ['c', 'numba'])
+def test_a_diverging_run_is_flagged_not_fatal_with_freeze_diverged(tuned, engine):
+    """As the numpy path's freeze_diverged: the study loses no chunk to one unstable run."""
+    from sim_plant.dynamics import PlantDivergedError
+    sc = with_limits(tuned, 1e9, (0.0, 0.0), 0.02)
+    q0, payload, _ = sample_initial_states(sc, 2, seed=4)
+    d = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1e8]])          # run 1: 1e8 N on joint 3
+    dist = (d, np.zeros(2), np.full(2, np.inf))
+    with pytest.raises(PlantDivergedError, match=r'run 1'):
+        simulate_batch_fast(sc, q0, np.zeros_like(q0), payload, record=False,
+                            step_disturbance=dist, engine=engine)
+    s = simulate_batch_fast(sc, q0, np.zeros_like(q0), payload, record=False,
+                            step_disturbance=dist, engine=engine,
+                            freeze_diverged=True)['summary']
+    ref = simulate_batch(sc, q0, np.zeros_like(q0), payload, record=False,
+                         disturbance=lambda t: d, freeze_diverged=True)['summary']
+    assert s['diverged'].tolist() == ref['diverged'].tolist() == [False, True]
+    assert s['diverged_at'][1] == pytest.approx(ref['diverged_at'][1])
+    assert np.isnan(s['diverged_at'][0])
