@@ -188,8 +188,9 @@ def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
     box brake on x2 or x3 act at once, the wall's projection comes last and may hand back a
     component against that box brake: the wall wins. In the safety study that happens in 40 %
     of the runs, always with the box brake braking a fast approach far from its face (h from
-    0.44 to 1.3 m, median 1.1 m, over 1674 such samples) while the wall is centimetres away; giving the plane to the box instead
-    (clamping again), or dropping tracking in that plane, each let one run in 1000 cross by
+    0.44 to 1.3 m, median 1.1 m, over 1674 such samples) while the wall is centimetres
+    away; giving the plane to the box instead (clamping again), or dropping tracking in that
+    plane, each let one run in 1000 cross by
     1e-5 to 2e-4 kc (seed 1, run 759), this form none. So, but for that case, the task force
     realised,
     f_s + sigma f_t, never has less along a barrier's push than the barrier asked for: the
