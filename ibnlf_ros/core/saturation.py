@@ -191,9 +191,10 @@ def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
     0.44 to 1.3 m, median 1.1 m, over 1674 such samples) while the wall is centimetres
     away; giving the plane to the box instead (clamping again), or dropping tracking in that
     plane, each let one run in 1000 cross by 1e-5 to 2e-4 kc (seed 1, run 759), this form
-    none. So, but for that case, the task force realised, f_s + sigma f_t, never has less along a barrier's push than the barrier asked for: the
-    projection form of a safety filter (a CBF-QP with one active constraint has this closed
-    form; Ames et al., IEEE TAC 2017). Without it the tracking law, whose NN has not yet
+    none. So, but for that case, the task force realised, f_s + sigma f_t, never has less
+    along a barrier's push than the barrier asked for: the projection form of a safety
+    filter (a CBF-QP with one active constraint has this closed form; Ames et al., IEEE TAC
+    2017). Without it the tracking law, whose NN has not yet
     learned a load, can cancel the brake on the joint that serves it: the safety study saw
     the prismatic joint pulled through the keep-out cylinder (seed 1, runs 279, 582, 924).
     Where no barrier acts, f_t is returned unchanged.
