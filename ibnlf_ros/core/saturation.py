@@ -194,9 +194,9 @@ def yield_to_safety(f_t: np.ndarray, box: np.ndarray, keep=None) -> np.ndarray:
     none. So, but for that case, the task force realised, f_s + sigma f_t, never has less
     along a barrier's push than the barrier asked for: the projection form of a safety
     filter (a CBF-QP with one active constraint has this closed form; Ames et al., IEEE TAC
-    2017). Without it the tracking law, whose NN has not yet
-    learned a load, can cancel the brake on the joint that serves it: the safety study saw
-    the prismatic joint pulled through the keep-out cylinder (seed 1, runs 279, 582, 924).
+    2017). Without it the tracking law, whose NN has not yet learned a load, can cancel the
+    brake on the joint that serves it: the safety study saw the prismatic joint pulled
+    through the keep-out cylinder (seed 1, runs 279, 582, 924).
     Where no barrier acts, f_t is returned unchanged.
     """
     f = np.where((box != 0.0) & (box * f_t < 0.0), 0.0, f_t)
