@@ -94,17 +94,24 @@ def test_simulate_refuses_an_unknown_scenario(tmp_path):
 
 # -- the box under actuator limits (issue 11) -------------------------------------------
 
-# metrics of the paper preset before the saturation-aware law: limits of 1000 never clip, so
-# the law must reproduce them to the last digit
+# metrics of the paper preset before the saturation-aware law (commit 8c98301, AVX-512
+# numpy kernels): limits of 1000 never clip, so the law must reproduce them. Not to the last
+# bit: numpy picks its SIMD kernels for exp, sin and tanh by CPU (AVX-512 or AVX2), and those
+# differ in the last ulp; the last digit of peak_tau[2] is ...196 on one and ...1954 on the
+# other. The run does not amplify rounding: a relative perturbation of 1e-13 of q0 moves
+# these figures by at most 2.4e-13 relative (measured), so 1e-12 relative is what the
+# algorithm guarantees on any CPU, and a real change of the law moves them far more.
 PAPER_10S = {
     'rms_z': [0.018943408970170883, 0.09489288217624667, 0.09728585237952779],
     'peak_tau': [56.84747297279457, 17.221571719034824, 50.26097998302196],
 }
+PAPER_10S_RTOL = 1e-12
 
 
 def test_paper_metrics_are_those_of_the_law_without_limits(paper, paper_run):
     m = metrics_of(paper, paper_run)
-    assert m['rms_z'] == PAPER_10S['rms_z'] and m['peak_tau'] == PAPER_10S['peak_tau']
+    for key, want in PAPER_10S.items():
+        np.testing.assert_allclose(m[key], want, rtol=PAPER_10S_RTOL, atol=0, err_msg=key)
     assert m['saturated_samples'] == 0 and m['peak_shortfall'] == [0.0, 0.0, 0.0]
 
 

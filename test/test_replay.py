@@ -92,7 +92,7 @@ def test_a_bag_that_is_missing_or_not_a_controller_run_is_status_2(tmp_path, cap
 
 @pytest.mark.ros
 @pytest.mark.slow
-def test_the_recorded_gains_reproduce_a_demo_run_to_1e_12(demo_bag, tmp_path):
+def test_the_recorded_gains_reproduce_a_demo_run_to_the_tolerance(demo_bag, tmp_path):
     doc, stdout = run_replay(demo_bag, tmp_path / 'same')
     assert doc['samples'] == 1001 and doc['states_without_recorded_command'] == 0
     assert doc['max_abs_effort_diff'] <= TOLERANCE and doc['reproduces_recording']
@@ -104,7 +104,7 @@ def test_the_recorded_gains_reproduce_a_demo_run_to_1e_12(demo_bag, tmp_path):
         np.testing.assert_allclose(cols(f'{key}_replayed'), cols(f'{key}_recorded'), rtol=0,
                                    atol=TOLERANCE, err_msg=key)
     assert (tmp_path / 'same' / 'replay.png').stat().st_size > 20000
-    assert 'reproduce the recorded commands to 1e-12' in stdout and 'open loop' in stdout
+    assert f'reproduce the recorded commands to {TOLERANCE:g}' in stdout and 'open loop' in stdout
 
 
 @pytest.mark.ros

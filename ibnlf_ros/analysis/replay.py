@@ -68,7 +68,13 @@ from .analyze import _label, _param_value
 __all__ = ['replay', 'main', 'ReplayError', 'RecordedRun', 'read_run', 'parse_set',
            'overrides_from_file', 'TOLERANCE']
 
-TOLERANCE = 1e-12          # [N m, N]: "reproduces the recorded command"
+# [N m, N]: "reproduces the recorded command". On the machine that recorded the bag the replay
+# is exact in practice (the same core step on the same float64 states, references and gains,
+# bit for bit from CDR); the tolerance is for a bag replayed on another CPU, where numpy's SIMD
+# kernels for exp/sin/tanh differ in the last ulp and the adaptive weights carry that
+# difference from sample to sample. 1e-9 is far above that drift and far below what any
+# gain change does to the command (test_replay: > 1 N for a change of kw and kz).
+TOLERANCE = 1e-9
 MAX_BRANCHES = 16          # candidate reference schedules followed side by side
 JOINT_STATES = '/joint_states'
 COMMANDS = '/effort_controller/commands'
