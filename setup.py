@@ -1,16 +1,50 @@
 """ament_python package ibnlf_ros: the iBLF-NN controller, the simulated plant, tools."""
 
+import importlib.util
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
+from setuptools.command.build_py import build_py
+from setuptools.command.develop import develop
 
 package_name = 'ibnlf_ros'
+ENGINE = Path(__file__).resolve().parent / 'ibnlf_ros' / 'offline' / 'engine'
+
+
+def _build_engine(dest: Path, warn) -> None:
+    """The C engine's library, built with the package (ibnlf_ros/offline/engine/clib.py).
+    No compiler: a warning, and the package still builds (the ROS nodes need no C engine;
+    the engine names the compiler it looked for when asked to run)."""
+    spec = importlib.util.spec_from_file_location('_ibnlf_clib', ENGINE / 'clib.py')
+    clib = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(clib)
+    try:
+        built = clib.build_packaged(dest)
+    except (clib.CompilerNotFoundError, clib.CompileError) as exc:
+        warn(f'the C engine (simulate --engine c) was not built: {exc}')
+    else:
+        print(f'built the C engine: {built}')
+
+
+class BuildPy(build_py):
+    def run(self):
+        super().run()
+        _build_engine(Path(self.build_lib) / 'ibnlf_ros' / 'offline' / 'engine', self.warn)
+
+
+class Develop(develop):                   # colcon build --symlink-install: in the tree
+    def run(self):
+        super().run()
+        _build_engine(ENGINE, self.warn)
+
 
 setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
-    package_data={'sim_plant': ['cengine.c']},      # the C engine builds it on first use
+    package_data={'ibnlf_ros.offline.engine': ['engine.c']},   # BuildPy compiles it
+    cmdclass={'build_py': BuildPy, 'develop': Develop},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -20,7 +54,7 @@ setup(
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
     ],
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,                     # a shared library inside
     maintainer='ibnlf_ros maintainers',
     maintainer_email='maintainers@ibnlf-ros.invalid',
     description='Adaptive NN task-space control with an integral barrier Lyapunov functional',
@@ -35,10 +69,10 @@ setup(
             'play = ibnlf_ros.entry:play',
             'analyze = ibnlf_ros.analysis.analyze:main',
             'replay = ibnlf_ros.analysis.replay:main',
-            'simulate = sim_plant.simulate:main',
-            'montecarlo = sim_plant.montecarlo:main',
-            'safety = sim_plant.safety:main',
-            'study = sim_plant.study:main',
+            'simulate = ibnlf_ros.offline.simulate:main',
+            'montecarlo = ibnlf_ros.offline.montecarlo:main',
+            'safety = ibnlf_ros.offline.safety:main',
+            'study = ibnlf_ros.offline.study:main',
             'demo = ibnlf_ros.demo:main',
         ],
     },

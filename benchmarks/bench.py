@@ -278,8 +278,8 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1) -> dict:
 
 def bench_offline(quick: bool) -> dict:
     from ibnlf_ros.scenario import load_scenario
-    from sim_plant.montecarlo import sample_initial_states
-    from sim_plant.simulate import simulate, simulate_batch
+    from ibnlf_ros.offline.montecarlo import sample_initial_states
+    from ibnlf_ros.offline.simulate import simulate, simulate_batch
     dur = 1.0 if quick else 2.0
     sc = load_scenario('paper', dur)
     t0 = time.perf_counter()
@@ -338,9 +338,9 @@ def _step_cost(nodes: int, exps: int, factors: int, substeps: int) -> tuple[int,
 
 def bench_fast(quick: bool) -> dict:
     from ibnlf_ros.scenario import load_scenario
-    from sim_plant.fast import simulate_batch_fast
-    from sim_plant.montecarlo import sample_initial_states
-    from sim_plant.simulate import simulate_batch
+    from ibnlf_ros.offline.engine.batch import simulate_batch_fast
+    from ibnlf_ros.offline.montecarlo import sample_initial_states
+    from ibnlf_ros.offline.simulate import simulate_batch
     n = 512
     dur = 0.2 if quick else 1.0
     tuned = load_scenario('tuned', dur)
@@ -370,7 +370,7 @@ def bench_fast(quick: bool) -> dict:
     numpy_rate = steps / numpy_s
     per_block = log['summary']['step_seconds'] / n         # one robot-step, per block
     from ibnlf_ros.core.rbf import RBFNetwork
-    from sim_plant.fast import _factor
+    from ibnlf_ros.offline.engine.batch import _factor
     rbf = RBFNetwork(tuned.controller_params.nn)
     kidx = np.flatnonzero(rbf._k != 0.0)
     use, _, _, counts = _factor(rbf._ck, kidx)
@@ -417,7 +417,7 @@ def bench_fast(quick: bool) -> dict:
 
     with tempfile.TemporaryDirectory() as tmp:
         def run(engine, e=env, seconds=sim_s):
-            return timed([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+            return timed([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--duration',
                           f'{seconds:g}', '--out', f'{tmp}/{engine}', '--no-figure',
                           '--engine', engine], e)
         run('numba')                                      # the warm-up runs
@@ -435,7 +435,7 @@ def bench_fast(quick: bool) -> dict:
         py = sys.executable
         whole['python_numpy_numba_import_s'] = timed([py, '-c', 'import numpy, numba, yaml'])
         for key, code in (('python_start_s', 'pass'), ('python_numpy_import_s', 'import numpy'),
-                          ('python_import_sim_plant_simulate_s', 'import sim_plant.simulate')):
+                          ('python_import_sim_plant_simulate_s', 'import ibnlf_ros.offline.simulate')):
             whole[key] = float(np.median([timed([py, '-c', code]) for _ in range(5)]))
     med = {k: float(np.median(whole[k])) for k in ('numpy_s', 'numba_s', 'c_s')}
     whole['median_s'] = med

@@ -3,7 +3,7 @@
 Importing rclpy and numpy takes about a second. A SIGINT or SIGTERM in that time is noted
 here and the process ends with status 0 and no traceback as soon as the imports are done
 (raising from the handler instead would interrupt rclpy's C extension mid-import, which
-rclpy reports as an ImportError); from then on ``fastpath.run_node`` takes over: the node
+rclpy reports as an ImportError); from then on ``hotpath.run_node`` takes over: the node
 finishes its sample and stops cleanly. So this module imports nothing heavy before its
 handlers are in place. Before it runs at all, for the first ~50 ms while Python starts and
 the console-script wrapper reads the package metadata, a signal has Python's default effect.

@@ -7,7 +7,7 @@
   label) and unstamped commands from other publishers are counted and never integrated. A
   missing answer is reported after ``command_timeout`` of wall time and the state is sent
   again; nothing is integrated with a stale command. Lossless: the state, /clock and
-  end-effector topics are KEEP_ALL (``fastpath.LOSSLESS_QOS``), so every sample stays queued
+  end-effector topics are KEEP_ALL (``hotpath.LOSSLESS_QOS``), so every sample stays queued
   until each reliable subscriber has acknowledged it; a stalled recorder loses nothing.
   When a subscriber stalls so long that the queue is full (5,000 samples), publishing
   blocks and the plant retries: the simulation pauses instead of losing messages, and the
@@ -39,7 +39,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from ibnlf_ros.nodes.conversions import command_is_fault, command_stamp, ns_to_time
-from ibnlf_ros.nodes.fastpath import (
+from ibnlf_ros.nodes.hotpath import (
     HIGH_RATE_DEPTH,
     LOSSLESS_QOS,
     DirectLoop,
@@ -57,7 +57,7 @@ __all__ = ['PlantNode', 'main']
 
 
 class PlantNode(Node):
-    """Everything runs in the main thread, from a DirectLoop (ibnlf_ros/nodes/fastpath.py):
+    """Everything runs in the main thread, from a DirectLoop (ibnlf_ros/nodes/hotpath.py):
     the commands, the realtime 1/dt tick, the start check, the lockstep watchdog and the
     diagnostics. The executor thread serves only the parameter services."""
 
@@ -79,7 +79,7 @@ class PlantNode(Node):
         self.start_delay = float(values['start_delay'])
         self._ready_since = None
         self.joints = self.cfg.joints
-        # lockstep is lossless (KEEP_ALL: see fastpath.LOSSLESS_QOS); realtime never blocks
+        # lockstep is lossless (KEEP_ALL: see hotpath.LOSSLESS_QOS); realtime never blocks
         qos = LOSSLESS_QOS if self.cfg.mode == 'lockstep' else HIGH_RATE_DEPTH
         self.state_pub = self.create_publisher(JointState, '/joint_states', qos)
         quiet = PublisherEventCallbacks(use_default_callbacks=False)   # fewer waitables

@@ -1,9 +1,9 @@
-"""The C engine (sim_plant/cengine.c through sim_plant.cengine) against the numpy reference.
-
-The same cases as test/test_fast_engine.py, to 1e-9, plus the build: the library is named by
-a hash of its source (a changed source builds a new one) and a missing compiler is an error
-naming it. These tests do not skip: without a C compiler they fail (``.ci/run`` installs gcc
-where it can). The first test builds the library into a per-session cache (about 1 s).
+"""The C engine (``ibnlf_ros/offline/engine/engine.c`` through ``clib``) against the numpy
+reference, to 1e-9, plus the build: the library is named by a hash of its source (a changed
+source builds a new one), a missing compiler is an error naming it, and an installed package
+carries its library and compiles nothing. These tests do not skip: without a C compiler they
+fail (``.ci/run`` installs gcc where it can). The first test builds the library into a
+per-session cache (about 1 s): the source tree has no packaged library.
 """
 
 import json
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from engine_check import KEYS, agree
 
-from sim_plant import cengine
-from sim_plant.fast import _factor, simulate_batch_fast
-from sim_plant.montecarlo import sample_initial_states
-from sim_plant.safety import _disturbance, draw_feasible, with_limits
-from sim_plant.simulate import simulate, simulate_batch
+from ibnlf_ros.offline.engine import clib as cengine
+from ibnlf_ros.offline.engine.batch import _factor, simulate_batch_fast
+from ibnlf_ros.offline.montecarlo import sample_initial_states
+from ibnlf_ros.offline.safety import _disturbance, draw_feasible, with_limits
+from ibnlf_ros.offline.simulate import simulate, simulate_batch
 
 
 @pytest.fixture(scope='module', autouse=True)
@@ -100,7 +100,7 @@ def test_a_changed_source_builds_a_new_library(tmp_path, monkeypatch):
     assert p1 != p2 and p1.parent == p2.parent == tmp_path
     cengine.build(changed, p2)
     assert p2.is_file() and not p1.exists()
-    assert not list(tmp_path.glob('.cengine-*'))           # no temporary left behind
+    assert not list(tmp_path.glob('.ibnlf-engine-*'))           # no temporary left behind
     # the flags are part of the name too
     monkeypatch.setattr(cengine, 'FLAGS', cengine.FLAGS + ('-g',))
     assert cengine.library_path(src) != p1
@@ -132,7 +132,7 @@ def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, c_cac
     env_out = {}
     for engine in ('numpy', 'c'):
         out = tmp_path / engine
-        r = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+        r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--duration',
                             '0.5', '--engine', engine, '--no-figure', '--out', str(out)],
                            capture_output=True, text=True, timeout=300,
                            env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
@@ -162,7 +162,7 @@ def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, c_cac
 
 
 def test_simulate_cli_without_a_compiler_says_what_is_missing(tmp_path):
-    r = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--duration',
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--duration',
                         '0.01', '--engine', 'c', '--no-figure', '--out', str(tmp_path / 'o')],
                        capture_output=True, text=True, timeout=300,
                        env={**os.environ, 'IBNLF_CACHE_DIR': str(tmp_path),
@@ -172,10 +172,10 @@ def test_simulate_cli_without_a_compiler_says_what_is_missing(tmp_path):
 
 
 def test_the_c_process_imports_no_heavy_modules(tmp_path, c_cache):
-    """simulate --engine c --no-figure: no numba, matplotlib, pinocchio, dask or rclpy."""
+    """simulate --engine c --no-figure: no matplotlib, pinocchio, dask or rclpy."""
     code = ('import sys, runpy; sys.argv = ["simulate", "paper", "--duration", "0.01", '
             f'"--engine", "c", "--no-figure", "--out", {str(tmp_path)!r}]\n'
-            'try:\n    runpy.run_module("sim_plant.simulate", run_name="__main__")\n'
+            'try:\n    runpy.run_module("ibnlf_ros.offline.simulate", run_name="__main__")\n'
             'except SystemExit as e:\n    assert not e.code, e.code\n'
             'bad = sorted(m for m in sys.modules if m.split(".")[0] in '
             '("numba", "matplotlib", "pinocchio", "dask", "distributed", "rclpy", "scipy"))\n'
@@ -186,21 +186,15 @@ def test_the_c_process_imports_no_heavy_modules(tmp_path, c_cache):
     assert r.stdout.strip().splitlines()[-1] == '[]'
 
 
-def test_the_c_and_numba_kernels_agree_to_the_bit(tuned):
-    """The two compiled engines are the same code: equal to the last bit (where numba is
-    installed; the comparisons above against numpy hold without it)."""
-    pytest.importorskip('numba', reason='the numba engine needs numba: pip install numba')
-    sc = tuned.with_duration(0.3)
-    q0, payload, _ = sample_initial_states(sc, 3, seed=5)
-    args = (sc, q0, np.zeros_like(q0), payload)
-    a = simulate_batch_fast(*args, engine='numba')
-    b = simulate_batch_fast(*args, engine='c')
+def test_numba_the_removed_engine_s_name_runs_the_c_engine(paper):
+    sc = paper.with_duration(0.05)
+    a, b = simulate(sc, engine='c'), simulate(sc, engine='numba')
     for k in KEYS + ('violation', 'saturated'):
         assert np.array_equal(a[k], b[k]), k
 
 
 def test_study_chunks_on_the_c_engine_match_the_numpy_path():
-    from sim_plant.study import StudySpec, run_chunk
+    from ibnlf_ros.offline.study import StudySpec, run_chunk
     base = dict(scenario='tuned', runs=3, chunk=3, duration=0.3, limit=30.0)
     a = run_chunk(StudySpec(**base), 'iblf', 0)
     b = run_chunk(StudySpec(**base, compiled='c'), 'iblf', 0)
@@ -213,13 +207,13 @@ def test_study_chunks_on_the_c_engine_match_the_numpy_path():
 
 
 def test_study_cli_takes_the_compiled_engine(tmp_path, c_cache):
-    r = subprocess.run([sys.executable, '-m', 'sim_plant.study', 'tuned', '--laws', 'iblf',
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.study', 'tuned', '--laws', 'iblf',
                         '--runs', '2', '--chunk', '2', '--duration', '0.05',
                         '--compiled-engine', 'c', '--out', str(tmp_path / 's')],
                        capture_output=True, text=True, timeout=300,
                        env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
     assert r.returncode == 0, r.stderr
-    assert json.loads((tmp_path / 's' / 'study.json').read_text())['compiled'] == 'c'
+    assert json.loads((tmp_path / 's' / 'study.json').read_text())['compiled'] is True
 
 
 def test_a_column_major_or_misshapen_start_is_read_right_or_refused(tuned):
@@ -245,7 +239,7 @@ def test_an_unwritable_cache_is_a_clear_error(tmp_path, monkeypatch):
         cengine.library()
 
 
-@pytest.mark.parametrize('engine', ['c', 'numba'])
+@pytest.mark.parametrize('engine', ['c', 'numba'])        # numba: the removed engine's name
 def test_a_diverging_run_is_flagged_not_fatal_with_freeze_diverged(tuned, engine):
     """As the numpy path's freeze_diverged: the study loses no chunk to one unstable run."""
     from sim_plant.dynamics import PlantDivergedError
@@ -264,3 +258,54 @@ def test_a_diverging_run_is_flagged_not_fatal_with_freeze_diverged(tuned, engine
     assert s['diverged'].tolist() == ref['diverged'].tolist() == [False, True]
     assert s['diverged_at'][1] == pytest.approx(ref['diverged_at'][1])
     assert np.isnan(s['diverged_at'][0])
+
+
+def test_simulate_runs_the_compiled_engine_by_default_and_says_so(tmp_path, c_cache):
+    env = {**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)}
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper',
+                        '--duration', '0.05', '--no-figure', '--out', str(tmp_path / 'a')],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    assert 'simulate: engine c (the compiled engine; --engine numpy runs' in r.stderr
+    assert json.loads((tmp_path / 'a' / 'metrics.json').read_text())['engine'] == 'c'
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper',
+                        '--duration', '0.05', '--no-figure', '--engine', 'numpy', '--out',
+                        str(tmp_path / 'b')], capture_output=True, text=True, timeout=300,
+                       env=env)
+    assert r.returncode == 0 and 'simulate: engine numpy (the reference), as asked' in r.stderr
+    assert json.loads((tmp_path / 'b' / 'metrics.json').read_text())['engine'] == 'numpy'
+
+
+def test_auto_falls_back_on_numpy_and_says_why(paper, tmp_path, monkeypatch):
+    from ibnlf_ros.offline.simulate import choose_engine
+    moved = type(paper)(paper.name, paper.path, 0.01,
+                        dict(paper.controller, box_center=[0.0, 0.05, 0.0]), paper.plant,
+                        paper.reference)
+    engine, why = choose_engine(moved)
+    assert engine == 'numpy' and 'centred at the origin, got box_center' in why
+    # no library and no compiler: numpy, naming the compiler looked for
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(tmp_path))
+    monkeypatch.setenv('IBNLF_CC', str(tmp_path / 'no-such-cc'))
+    monkeypatch.setattr(cengine, '_LIB', None)
+    engine, why = choose_engine(paper)
+    assert engine == 'numpy' and 'no C compiler' in why and 'no-such-cc' in why
+    monkeypatch.setattr(cengine, '_LIB', None)
+
+
+def test_the_installed_package_carries_its_library_and_compiles_nothing(tmp_path):
+    """colcon build (setup.py's build_py) builds the library with the package: the installed
+    simulate runs the C engine with no compiler and an empty cache."""
+    from rosutil import LIB, require_install
+    require_install()
+    site = next((LIB.parents[1]).glob('python3*/site-packages'))
+    lib = site / 'ibnlf_ros' / 'offline' / 'engine' / cengine.PACKAGED.name
+    assert lib.is_file() and lib.with_suffix('.key').is_file()
+    cache = tmp_path / 'cache'
+    env = {**os.environ, 'IBNLF_CACHE_DIR': str(cache), 'IBNLF_CC': '/nonexistent/cc'}
+    env.pop('CC', None)
+    r = subprocess.run([str(LIB / 'simulate'), 'paper', '--duration', '0.05', '--no-figure',
+                        '--out', str(tmp_path / 'o')], capture_output=True, text=True,
+                       timeout=300, env=env, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert 'simulate: engine c (the compiled engine' in r.stderr
+    assert not cache.exists() or not list(cache.iterdir())

@@ -10,9 +10,9 @@ import pytest
 
 from ibnlf_ros.core.metrics import METRIC_KEYS
 from ibnlf_ros.scenario import load_scenario
-from sim_plant.montecarlo import run_montecarlo
-from sim_plant.safety import with_limits
-from sim_plant.simulate import metrics_of, simulate, simulate_batch
+from ibnlf_ros.offline.montecarlo import run_montecarlo
+from ibnlf_ros.offline.safety import with_limits
+from ibnlf_ros.offline.simulate import metrics_of, simulate, simulate_batch
 
 
 @pytest.fixture(scope='module')
@@ -68,7 +68,7 @@ def test_montecarlo_random_starts_and_payloads_never_violate(tuned):
 
 def test_simulate_command_writes_the_contract(tmp_path):
     out = tmp_path / 'sim'
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'paper', '--out', str(out),
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--out', str(out),
                           '--duration', '1.5'], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert 'RMS z (window)' in res.stdout and 'sim time' in res.stderr
@@ -85,7 +85,7 @@ def test_simulate_command_writes_the_contract(tmp_path):
 
 
 def test_simulate_refuses_an_unknown_scenario(tmp_path):
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'nope', '--out',
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'nope', '--out',
                           str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
     assert "unknown scenario 'nope': expected one of [" in res.stderr
@@ -135,7 +135,7 @@ def test_90N_outside_the_condition_still_keeps_the_box():
 
 def test_110N_beyond_the_limit_leaves_the_box_is_reported_with_exit_4_and_pushed_back(tmp_path):
     # 110 N outward on the prismatic joint against a limit of 100: no law can hold it
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.simulate', 'limits-110N', '--out',
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'limits-110N', '--out',
                           str(tmp_path), '--duration', '3'], capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 4, (res.returncode, res.stdout[-2000:], res.stderr[-2000:])

@@ -14,7 +14,7 @@ from rosutil import LIB, Procs, new_domain, pid_alive, require_install
 from ibnlf_ros.analysis.analyze import load_run
 from ibnlf_ros.core.metrics import METRIC_KEYS
 from ibnlf_ros.scenario import load_scenario
-from sim_plant.simulate import metrics_of, simulate
+from ibnlf_ros.offline.simulate import metrics_of, simulate
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
@@ -158,7 +158,7 @@ def test_metadata_has_the_keys_rosbag2_reads(demo):
 def test_analyze_compares_an_iblf_bag_with_a_blf_bag_recorded_through_the_nodes(demo, tmp_path):
     """law:=blf through the real nodes (issue 12): its bag reproduces the offline blf run, and
     `analyze` of the two bags gives one table with a column a law."""
-    from sim_plant.simulate import simulate_batch
+    from ibnlf_ros.offline.simulate import simulate_batch
     d = yaml.safe_load(load_scenario('paper').path.read_text())
     d['/**']['ros__parameters'].update(scenario='paper-blf', duration=3.0)
     d['ibnlf_controller']['ros__parameters']['law'] = 'blf'

@@ -11,7 +11,7 @@ import pytest
 from ibnlf_ros.core.kinematics import RRPKinematics
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import RRPDynamics
-from sim_plant.safety import (
+from ibnlf_ros.offline.safety import (
     FEASIBLE_FRACTION,
     disturbance_bound,
     draw_feasible,
@@ -64,7 +64,7 @@ def test_a_seeded_monte_carlo_inside_the_feasible_set_never_leaves_the_box(tuned
 
 def test_safety_command_writes_runs_summary_and_figure(tmp_path):
     out = tmp_path / 'study'
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.safety', 'tuned', '--runs', '6',
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.safety', 'tuned', '--runs', '6',
                           '--duration', '1.5', '--sweep-runs', '1', '--sweep-duration', '1.0',
                           '--out', str(out)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -80,7 +80,7 @@ def test_safety_command_writes_runs_summary_and_figure(tmp_path):
 
 
 def test_safety_command_refuses_bad_arguments(tmp_path):
-    res = subprocess.run([sys.executable, '-m', 'sim_plant.safety', 'tuned', '--runs', '0',
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.safety', 'tuned', '--runs', '0',
                           '--out', str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and '--runs must be >= 1, got 0' in res.stderr
 
@@ -100,7 +100,7 @@ HEAVY_DRAWS = {
 
 
 def test_loads_near_every_bound_from_t0_keep_the_box(tuned):
-    from sim_plant.simulate import simulate_batch
+    from ibnlf_ros.offline.simulate import simulate_batch
     sc = with_limits(tuned, 100.0, (1e-4, 1e-3), 3.0, seed=1)
     load = np.abs(HEAVY_DRAWS['d']) + gravity_bound(sc, HEAVY_DRAWS['payload'])
     assert np.all(load <= FEASIBLE_FRACTION * 100.0)             # inside the promise

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sim_plant import study
-from sim_plant.study import StudySpec, cvar, run_chunk, run_study, study_scenario
+from ibnlf_ros.offline.study import StudySpec, cvar, run_chunk, run_study, study_scenario
 
 # tiny: 3 runs in chunks of 2, 0.2 s each, so the whole file costs seconds
 SPEC = StudySpec('paper', runs=3, seed=5, chunk=2, duration=0.2)
@@ -129,7 +129,7 @@ def test_references_graze_and_waypoints_stay_inside_the_box():
 
 
 def test_cli_runs_and_rejects_bad_arguments(tmp_path, capsys):
-    cmd = [sys.executable, '-m', 'sim_plant.study', 'paper', '--runs', '2', '--chunk', '2',
+    cmd = [sys.executable, '-m', 'ibnlf_ros.offline.study', 'paper', '--runs', '2', '--chunk', '2',
            '--duration', '0.2', '--laws', 'iblf,pd', '--out', str(tmp_path / 's')]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

@@ -14,8 +14,8 @@ import pytest
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import load_scenario
 from sim_plant.config import PlantConfig
-from sim_plant.montecarlo import SIGMA_MIN, sample_initial_states
-from sim_plant.safety import (
+from ibnlf_ros.offline.montecarlo import SIGMA_MIN, sample_initial_states
+from ibnlf_ros.offline.safety import (
     FEASIBLE_FRACTION,
     disturbance_bound,
     draw_feasible,
@@ -23,9 +23,9 @@ from sim_plant.safety import (
     sweep_joint,
     with_limits,
 )
-from sim_plant.safety import main as safety_main
-from sim_plant.study import StudySpec, study_scenario
-from sim_plant.study import main as study_main
+from ibnlf_ros.offline.safety import main as safety_main
+from ibnlf_ros.offline.study import StudySpec, study_scenario
+from ibnlf_ros.offline.study import main as study_main
 from sim_plant.urdf_dynamics import UrdfDynamics
 
 NOISE = (1e-4, 1e-3)

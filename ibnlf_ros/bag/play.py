@@ -213,7 +213,7 @@ def _fmt_s(ns: int) -> str:
 
 class _PlayLoop:
     """The playback in the main thread, the executor in a background one (parameter
-    services); the interface ``fastpath.run_node`` drives (spin, running, join, destroy)."""
+    services); the interface ``hotpath.run_node`` drives (spin, running, join, destroy)."""
 
     def __init__(self, node) -> None:
         self.node = node
@@ -252,7 +252,7 @@ def make_player(pb: Playback, a, executor):
     from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
 
-    from ..nodes.fastpath import stop_requested
+    from ..nodes.hotpath import stop_requested
 
     class Player(Node):
         def __init__(self) -> None:
@@ -479,7 +479,7 @@ def main(argv=None) -> int:
     print(f'play: {a.bag}: {len(playing)} topics, {sum(t.count for t in playing)} messages '
           f'over {_fmt_s(pb.end_ns - pb.start_ns)} s, at rate {a.rate:g}', file=sys.stderr,
           flush=True)
-    from ..nodes.fastpath import run_node
+    from ..nodes.hotpath import run_node
     return run_node(lambda ex: make_player(pb, a, ex), ['play', *ros_args], prog='play')
 
 

@@ -35,7 +35,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from ..nodes.fastpath import DirectLoop, install_signal_handlers, locked
+from ..nodes.hotpath import DirectLoop, install_signal_handlers, locked
 from .losses import LossTracker
 from .msgdefs import UnknownTypeError, msgdef
 from .writer import BagError, BagWriter, DiskFullError, LogClock, TopicInfo, qos_yaml
@@ -68,7 +68,7 @@ class RecorderNode(Node):
     def __init__(self, bag: BagWriter, topics: list[str], executor, regex: str | None = None,
                  **kwargs) -> None:
         super().__init__('recorder', **kwargs)
-        # every recorded topic is served by the direct loop (fastpath.py): the executor's
+        # every recorded topic is served by the direct loop (hotpath.py): the executor's
         # per-message overhead would cap the rate far below a 1 kHz run's dozen topics
         self.loop = DirectLoop(self, executor)
         self.bag = bag
@@ -240,7 +240,7 @@ def main(argv=None) -> int:
     except BagError as exc:
         print(f'record: {exc}', file=sys.stderr, flush=True)
         return 2
-    # SIGINT/SIGTERM only ask the loop to stop (fastpath): the bag is then closed in the
+    # SIGINT/SIGTERM only ask the loop to stop (hotpath): the bag is then closed in the
     # finally below; a second signal during the close does not kill the process
     install_signal_handlers()
     rclpy.init(args=['record', *ros_args], signal_handler_options=SignalHandlerOptions.NO)

@@ -4,7 +4,7 @@ It converts messages to arrays, calls ``IblfController.step`` once per JointStat
 from the header stamps, and converts back. The control arithmetic lives in the core, the
 safety decisions (SPEC section 8) in ``core.supervisor``.
 
-Threads (see ``fastpath``): the control sample runs in the main thread, served directly from
+Threads (see ``hotpath``): the control sample runs in the main thread, served directly from
 /joint_states; parameters, references, services, lifecycle transitions and diagnostics run
 in the executor's thread. The two meet only in a hand-off: the executor thread parses and
 validates in full, then leaves an immutable result (parameters, a trajectory, a request) in
@@ -57,7 +57,7 @@ from .conversions import (
     stamp_ns,
     trajectory_from_msg,
 )
-from .fastpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
+from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS', 'PARAMETERS_QOS',
            'LATCHED_QOS', 'PATH_POINTS']

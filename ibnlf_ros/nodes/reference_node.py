@@ -24,7 +24,7 @@ from ..params.reference import REFERENCE_NODE, REFERENCE_SCHEMA
 from ..params.ros import declare_schema, read_schema
 from .controller_node import REFERENCE_QOS
 from .conversions import trajectory_to_msg
-from .fastpath import StartupError, run_node
+from .hotpath import StartupError, run_node
 
 __all__ = ['ReferenceNode', 'segment_points', 'main']
 

@@ -24,9 +24,10 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.core.metrics import compute_metrics
 from ibnlf_ros.scenario import Scenario, load_scenario
 
-from .config import PlantConfig
+from sim_plant.config import PlantConfig
 
 __all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
+           'choose_engine',
            'EXIT_LEFT_THE_BOX', 'main']
 
 
@@ -90,7 +91,7 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     # imported here, not at the top: the compiled engines' processes need neither
     from ibnlf_ros.core.baselines import make_law
 
-    from .arm import SimulatedArm
+    from sim_plant.arm import SimulatedArm
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params
     if q0 is None:
@@ -222,20 +223,42 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     return log
 
 
-ENGINES = ('numpy', 'numba', 'c')
+ENGINES = ('auto', 'numpy', 'c', 'numba')   # numba: the removed engine's name, runs C
+
+
+def choose_engine(sc: Scenario, engine: str = 'auto') -> tuple[str, str]:
+    """(engine, why): the engine that runs ``sc`` for ``engine``. 'auto' is the compiled C
+    engine where it supports the scenario and can be built or loaded here, else numpy, and
+    ``why`` says which and why (printed by ``simulate``)."""
+    if engine not in ENGINES:
+        raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
+    if engine == 'numpy':
+        return 'numpy', 'numpy (the reference), as asked'
+    if engine == 'numba':
+        return 'c', 'c (the compiled engine; --engine numba is the removed engine\'s name)'
+    if engine == 'c':
+        return 'c', 'c (the compiled engine), as asked'
+    from .engine import batch
+    why = batch.unsupported(sc)
+    if why is not None:
+        return 'numpy', f'numpy, because {why}'
+    if not batch.available('c'):
+        from .engine.clib import compiler
+        return 'numpy', (f'numpy, because the C engine is not built and no C compiler '
+                         f'({compiler()!r}, or gcc) is on PATH')
+    return 'c', 'c (the compiled engine; --engine numpy runs the numpy reference)'
 
 
 def simulate(sc: Scenario, progress=None, engine: str = 'numpy') -> dict:
-    """One closed loop; arrays (K, 3). ``engine``: 'numpy' (the reference), 'numba' or 'c'
-    (``sim_plant.fast``, the same loop compiled by numba or by the C compiler; iblf on the
-    RRP arm)."""
-    if engine in ('numba', 'c'):
-        from .fast import simulate_batch_fast
+    """One closed loop; arrays (K, 3). ``engine``: 'numpy' (the reference), 'c' (the same
+    loop compiled: ``ibnlf_ros.offline.engine``; iblf on the RRP arm, 'numba' is an alias)
+    or 'auto' (``choose_engine``)."""
+    engine = choose_engine(sc, engine)[0]
+    if engine == 'c':
+        from .engine.batch import simulate_batch_fast
         log = simulate_batch_fast(sc, progress=progress, engine=engine)
-    elif engine == 'numpy':
-        log = simulate_batch(sc, progress=progress)
     else:
-        raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
+        log = simulate_batch(sc, progress=progress)
     return {k: (v[:, 0] if isinstance(v, np.ndarray) and v.ndim >= 2
                 and k not in ('kc', 'box_center') else v)
             for k, v in log.items()}
@@ -285,7 +308,7 @@ def write_report(out: Path, sc: Scenario, run: dict, metrics: dict,
 def _build_errors(engine: str) -> tuple:
     if engine != 'c':
         return ()
-    from .cengine import CompileError, CompilerNotFoundError
+    from .engine.clib import CompileError, CompilerNotFoundError
     return (CompileError, CompilerNotFoundError)
 
 
@@ -296,9 +319,10 @@ def main(argv=None) -> int:
     ap.add_argument('--duration', type=float, default=None, help='override the duration [s]')
     ap.add_argument('--window', type=float, default=4.0, help='late window [s] (default 4)')
     ap.add_argument('--no-figure', action='store_true', help='skip figure.png')
-    ap.add_argument('--engine', choices=ENGINES, default='numpy',
-                    help='numpy (the reference, default), numba or c (compiled, iblf on RRP; '
-                         'c needs a C compiler, numba the numba package)')
+    ap.add_argument('--engine', choices=ENGINES, default='auto',
+                    help='auto (default: the compiled C engine where it supports the '
+                         'scenario, else numpy; it says which ran), numpy (the reference) or '
+                         'c (iblf on the RRP arm; numba is an alias of c)')
     a = ap.parse_args(argv)
     try:
         sc = load_scenario(a.scenario, a.duration)
@@ -306,18 +330,21 @@ def main(argv=None) -> int:
         print(f'simulate: {exc}', file=sys.stderr)
         return 2
     print(f'simulate: scenario {sc.name} ({sc.path}), {sc.duration:g} s', file=sys.stderr)
+    engine, why = choose_engine(sc, a.engine)
+    print(f'simulate: engine {why}', file=sys.stderr)
     t0 = time.perf_counter()
     try:
         run = simulate(sc, progress=_progress_printer(sys.stderr, sc.duration),
-                       engine=a.engine)
+                       engine=engine)
     except RuntimeError as exc:         # NotImplementedError, or no C compiler
-        if not isinstance(exc, (NotImplementedError, *_build_errors(a.engine))):
+        if not isinstance(exc, (NotImplementedError, *_build_errors(engine))):
             raise
         print(f'simulate: --engine {a.engine}: {exc}', file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
     m = metrics_of(sc, run, a.window)
     m['wall_time'] = wall
+    m['engine'] = engine
     write_report(a.out, sc, run, m, figure=not a.no_figure)
     print(format_table(m))
     fig = '' if a.no_figure else f' and {a.out / "figure.png"}'

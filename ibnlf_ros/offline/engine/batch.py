@@ -1,43 +1,37 @@
-"""The offline closed loop compiled: the iBLF step and the RK4 plant, per robot.
+"""The offline closed loop compiled: the iBLF step and the RK4 plant, per robot, in C.
 
-``simulate_batch_fast`` runs what ``simulate.simulate_batch`` runs for ``law='iblf'`` on the
-RRP arm, with the same arguments and the same log and summary, compiled: one loop per robot
-over the samples, no per-sample Python. Two backends run the same kernels, mirrored
-expression by expression (same expressions, same order, so they agree to rounding):
+``simulate_batch_fast`` runs what ``ibnlf_ros.offline.simulate.simulate_batch`` runs for
+``law='iblf'`` on the RRP arm, with the same arguments and the same log and summary,
+compiled: one loop per robot over the samples, no per-sample Python. The kernels are in
+``engine.c`` (beside this file), mirrored from the numpy path expression by expression (same
+expressions, same order, so they agree to rounding); ``clib`` builds and loads them with
+ctypes, and splits the robots over threads.
 
-- ``engine='numba'``: ``sim_plant/fast_numba.py``, robots in parallel (``prange``), cached on
-  disk by numba (``cache=True``: the first run on a machine compiles for about 20 s);
-- ``engine='c'``: ``sim_plant/cengine.c``, compiled by the system C compiler on first use and
-  loaded with ctypes (``sim_plant/cengine.py``); robots split over threads. It exists for the
-  start-up: importing numba and loading its cache costs 0.7 s per process, the C library
-  a few milliseconds.
-
-This module holds what both share and imports neither numba nor the C library until a run
-asks for it: the parameter packing (``prepare``), the noise drawn in numpy from the plant's
-generator, in blocks, in the order the numpy path draws it (``run``), and the log and
+This module holds the parameter packing (``prepare``), the noise drawn in numpy from the
+plant's generator, in blocks, in the order the numpy path draws it (``run``), and the log and
 summary of ``simulate_batch`` (``finish``). The numpy path stays the readable reference;
-``test/test_fast_engine.py`` and ``test/test_c_engine.py`` hold the engines to 1e-9 on the
-``paper`` and ``tuned`` scenarios and on runs where the safety filter of ``saturation`` acts.
+``test/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and ``tuned`` scenarios
+and on runs where the safety filter of ``saturation`` acts.
 
 What is compiled, each beside the reference it mirrors:
 
-- ``_axis`` = ``iblf.axis_terms`` on floats (``_pieces``, ``_T``, ``_rho_bar_partials_from``);
-- ``_step`` = ``IblfController.step`` for one robot, including the barrier-first allocation,
+- ``axis`` = ``iblf.axis_terms`` on floats (``_pieces``, ``_T``, ``_rho_bar_partials_from``);
+- ``step`` = ``IblfController.step`` for one robot, including the barrier-first allocation,
   the brakes, the tracking yield and the push-back of ``saturation``;
-- ``_accel`` / the RK4 loop = ``RRPDynamics._accel`` and ``integrator.rk4_hold``.
+- ``accel`` / the RK4 loop = ``RRPDynamics._accel`` and ``integrator.rk4_hold``.
 
 Supported: the RRP arm and the iBLF law (the baselines run on the numpy path), any reference
 (sampled in numpy beforehand), measurement noise, a constant disturbance from
 ``disturbance_start`` or the per-run step disturbances of the ``safety`` and ``study``
 draws. Not supported (``NotImplementedError`` naming it): lost states, delays, a payload step.
-Why numba at all: the loop is scalar code with branches (the iBLF pieces, the filter), which
-numba compiles as written; JAX would need the branches rewritten as selects and the loop as a
-``lax.scan``, and brings a far larger install.
+
+There was a numba engine of the same kernels until 2026-12; C beat it on every measured
+figure (docs/performance.md) and loads in milliseconds, so it was removed. ``engine='numba'``
+is still accepted and runs the C engine.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from types import SimpleNamespace
 
@@ -47,25 +41,32 @@ from ibnlf_ros.core import saturation
 from ibnlf_ros.core.kinematics import make_kinematics
 from ibnlf_ros.core.rbf import RBFNetwork
 
-from .config import PlantConfig
-from .dynamics import PlantDivergedError, RRPDynamics
+from sim_plant.config import PlantConfig
+from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
-__all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'BLOCK',
-           'ENGINES']
+__all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
+           'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
 
 BLOCK = 500           # samples per compiled call (noise drawn and progress shown per block)
-ENGINES = ('numba', 'c')
+ENGINES = ('c',)
+ALIASES = {'numba': 'c'}          # the numba engine was removed; its name runs the C engine
 
 
-def available(engine: str = 'numba') -> bool:
-    """Whether ``engine`` can run here: numba installed, or a C compiler found (or the C
-    library already built)."""
-    if engine == 'numba':
-        return importlib.util.find_spec('numba') is not None
-    if engine == 'c':
-        from . import cengine
-        return cengine.available()
-    raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
+def engine_name(engine: str) -> str:
+    """The compiled engine that ``engine`` names (``ENGINES``, or an alias of one)."""
+    name = ALIASES.get(engine, engine)
+    if name not in ENGINES:
+        raise ValueError(f'engine must be one of {list(ENGINES) + list(ALIASES)}, got '
+                         f'{engine!r}')
+    return name
+
+
+def available(engine: str = 'c') -> bool:
+    """Whether ``engine`` can run here: its library is built, or a C compiler is there to
+    build it."""
+    engine_name(engine)
+    from . import clib
+    return clib.available()
 
 
 def _factor(ck: np.ndarray, kidx: np.ndarray):
@@ -86,28 +87,36 @@ def _factor(ck: np.ndarray, kidx: np.ndarray):
     return use, idx, vals, (counts if counts.size else np.ones(1, dtype=np.int64))
 
 
+def unsupported(sc, law: str = 'iblf') -> str | None:
+    """Why the compiled engine cannot run scenario ``sc`` with ``law``, or None if it can."""
+    if law != 'iblf':
+        return f'the compiled engine runs law iblf only, got {law!r}'
+    if sc.controller['robot'] != 'rrp':
+        return f'the compiled engine is RRP only, got robot {sc.controller["robot"]!r}'
+    if PlantConfig(sc.plant).payload_step_time >= 0.0:
+        return 'the compiled engine has no payload step'
+    center = sc.controller_params.box_center
+    if np.any(center != 0.0):
+        return (f'the compiled engine knows only a box centred at the origin, got '
+                f'box_center {center.tolist()}')
+    return None
+
+
 def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = True,
             disturbance=None, drop_every: int = 0, delay_steps: int = 0, law: str = 'iblf',
             track: int | None = None, step_disturbance=None) -> SimpleNamespace:
     """Check what is supported and pack every array the kernels read and write (the state
     of the run: ``run`` advances it, ``finish`` turns it into the log)."""
-    if law != 'iblf':
-        raise NotImplementedError(f'the compiled engine runs law iblf only, got {law!r}')
     if drop_every or delay_steps:
         raise NotImplementedError('the compiled engine has no lost states or delays')
     if disturbance is not None:
         raise NotImplementedError('the compiled engine takes step_disturbance=(d, t_on, '
                                   't_off), not a callable')
-    if sc.controller['robot'] != 'rrp':
-        raise NotImplementedError(f'the compiled engine is RRP only, got '
-                                  f'{sc.controller["robot"]!r}')
+    why = unsupported(sc, law)
+    if why is not None:
+        raise NotImplementedError(why)
     cfg = PlantConfig(sc.plant)
-    if cfg.payload_step_time >= 0.0:
-        raise NotImplementedError('the compiled engine has no payload step')
     p = sc.controller_params
-    if np.any(p.box_center != 0.0):
-        raise NotImplementedError(f'the compiled engine knows only a box centred at the '
-                                  f'origin, got box_center {p.box_center.tolist()}')
     if q0 is None:
         q0s, dq0s = cfg.initial_state()
         n = batch or 1
@@ -181,27 +190,11 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         track_out=np.zeros((2, steps + 1, 3)), status=np.zeros(n, dtype=np.int64))
 
 
-def _numba_block(st, k0, nb, nq, nv) -> None:
-    from .fast_numba import _block
-    _block(k0, nb, st.steps, st.dt_ns, st.q, st.dq, st.tau, st.W, st.p_hat, st.S_prev,
-           st.om_prev, st.dp_prev, st.active, st.m3s, st.cp, st.ck, st.ck2, st.kidx,
-           st.factored, st.fidx, st.fval, st.fcount, st.pl, st.lim_plant, st.substeps,
-           st.refs, nq, nv, st.d, st.t_on, st.t_off, st.dist_start, st.late_from, st.max_dt,
-           st.sums, st.peaks, st.counts, st.rec, st.rec_flags, st.record,
-           -1 if st.track is None else int(st.track), st.track_out, st.status)
-
-
-def kernel(engine: str):
+def kernel(engine: str = 'c'):
     """The block function of ``engine``: f(state, k0, samples, noise_q, noise_v)."""
-    if engine == 'numba':
-        if not available('numba'):
-            raise NotImplementedError('--engine numba needs numba (pip install numba), '
-                                      'which is not installed')
-        return _numba_block
-    if engine == 'c':
-        from .cengine import block
-        return block
-    raise ValueError(f'engine must be one of {list(ENGINES)}, got {engine!r}')
+    engine_name(engine)
+    from .clib import block
+    return block
 
 
 def run(st: SimpleNamespace, block, progress=None, timing: bool = False,
@@ -277,12 +270,12 @@ def simulate_batch_fast(sc, q0=None, dq0=None, payloads=None, batch=None, progre
                         record: bool = True, disturbance=None, drop_every: int = 0,
                         delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
                         timing: bool = False, step_disturbance=None,
-                        engine: str = 'numba', freeze_diverged: bool = False) -> dict:
+                        engine: str = 'c', freeze_diverged: bool = False) -> dict:
     """``simulate_batch`` compiled (see the module docstring for what is supported).
 
     ``step_disturbance`` = (d (N, 3), t_on (N,), t_off (N,)) is the per-run disturbance of
     the safety and study draws (d while t_on <= t < t_off); a general callable
-    ``disturbance`` is not supported here. ``engine``: 'numba' or 'c' (``ENGINES``).
+    ``disturbance`` is not supported here. ``engine``: 'c' (``ENGINES``; 'numba' is an alias).
     ``freeze_diverged``: a diverging run is skipped from then on and flagged in
     ``summary['diverged']`` / ``['diverged_at']`` instead of raising (its summary stops
     there; the numpy path holds it at its last plausible state and goes on counting).

@@ -1,18 +1,17 @@
-/* The offline closed loop of sim_plant.fast in C: the iBLF step and the RK4 plant, per robot.
+/* The offline closed loop in C: the iBLF step and the RK4 plant, per robot.
  *
- * The numba kernels of sim_plant/fast_numba.py, expression by expression (same expressions,
- * same order, so the two and the numpy path agree to rounding):
- *   axis_terms = _axis    (iblf.axis_terms on floats, with its series branch)
- *   fk_jac     = _fk_jac  (RRP forward kinematics and Jacobian)
- *   accel      = _accel   (RRPDynamics._accel, LDL^T with M23 = 0)
- *   rk4        = _rk4     (integrator.rk4_hold for one arm)
- *   step       = _step    (IblfController.step for one robot: the adaptation, the RBF layer,
- *                          the barrier-first allocation, the brakes, the tracking yield,
- *                          the push-back)
- *   ibnlf_block = _block  (samples k0 .. k0 + nsteps - 1 for every robot)
- * Compiled by sim_plant/cengine.py with the system C compiler (-O2, no -ffast-math: IEEE
+ * Mirrors the numpy path expression by expression (same expressions, same order, so the two
+ * agree to rounding; test/test_c_engine.py holds them to 1e-9):
+ *   axis_terms  = iblf.axis_terms on floats, with its series branch
+ *   fk_jac      = RRPKinematics: forward kinematics and Jacobian
+ *   accel       = RRPDynamics._accel, LDL^T with M23 = 0
+ *   rk4         = integrator.rk4_hold for one arm
+ *   step        = IblfController.step for one robot: the adaptation, the RBF layer, the
+ *                 barrier-first allocation, the brakes, the tracking yield, the push-back
+ *   ibnlf_block = samples k0 .. k0 + nsteps - 1 for every robot
+ * Compiled by clib.py (beside this file) with the C compiler (-O2, no -ffast-math: IEEE
  * semantics as numpy's) and called through ctypes. Arrays are C-contiguous doubles, int64
- * and bools as one byte (numpy's bool_), in the shapes sim_plant.fast.prepare gives them.
+ * and bools as one byte (numpy's bool_), in the shapes batch.prepare gives them.
  */
 
 #include <math.h>
@@ -172,7 +171,7 @@ static void rk4(double *q, double *dq, const double *tau, double dt, i64 substep
     }
 }
 
-/* The network's constant layout (RBFNetwork, and its factored form: sim_plant.fast._factor) */
+/* The network's constant layout (RBFNetwork, and its factored form: ibnlf_ros.offline.engine.batch._factor) */
 typedef struct {
     i64 nodes;
     const double *ck;       /* (nodes, 12) */

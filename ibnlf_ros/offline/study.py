@@ -45,7 +45,7 @@ from ibnlf_ros.core.baselines import LAWS
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 
-from .config import PlantConfig
+from sim_plant.config import PlantConfig
 from .safety import DEFAULT_LIMIT, _disturbance, draw_feasible, is_rrp, with_limits
 from .simulate import simulate_batch
 
@@ -70,8 +70,8 @@ class StudySpec:
     limit: float | None = 100.0
     noise: tuple[float, float] = (1e-4, 1e-3)
     reference: str = 'scenario'
-    compiled: bool | str = False   # iblf chunks on sim_plant.fast (agrees to ~1e-9):
-    #                                True or 'numba' the numba engine, 'c' the C engine
+    compiled: bool = False        # iblf chunks on the compiled engine (agrees to ~1e-9);
+    #                               'c' and 'numba' (the removed engine's name) mean True
 
     def __post_init__(self) -> None:
         for name in ('runs', 'chunk'):
@@ -90,6 +90,7 @@ class StudySpec:
         if self.compiled not in (False, True, 'numba', 'c'):
             raise ValueError(f"compiled must be False, True, 'numba' or 'c', got "
                              f'{self.compiled!r}')
+        object.__setattr__(self, 'compiled', bool(self.compiled))
 
     @property
     def chunks(self) -> int:
@@ -133,7 +134,7 @@ def study_scenario(spec: StudySpec) -> Scenario:
     """The scenario of the study: limits, noise and reference applied (noise seed per chunk)."""
     base = load_scenario(spec.scenario, spec.duration)
     if spec.compiled and not is_rrp(base):
-        raise ScenarioError(f'--compiled: the compiled engine (sim_plant.fast) simulates the '
+        raise ScenarioError(f'--compiled: the compiled engine (ibnlf_ros.offline.engine.batch) simulates the '
                             f'RRP arm only; scenario {base.name} has the model '
                             f'{base.plant.get("model", "rrp")!r} (robot '
                             f'{base.controller.get("robot", "rrp")!r}): run without --compiled')
@@ -176,13 +177,13 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
     sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, plant, sc.reference)
     dt = PlantConfig(sc.plant).dt
     if spec.compiled and law == 'iblf':
-        from .fast import simulate_batch_fast
+        from .engine.batch import simulate_batch_fast
         log = simulate_batch_fast(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
                                   draws['payload'][sl], progress=progress, record=False,
                                   step_disturbance=(draws['d'][sl], draws['t_on'][sl],
                                                     draws['t_off'][sl]),
                                   track=0 if index == 0 else None, timing=True,
-                                  engine='c' if spec.compiled == 'c' else 'numba',
+                                  engine='c',
                                   freeze_diverged=True)
     else:
         log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
@@ -229,6 +230,8 @@ def _check_manifest(out: Path, spec: StudySpec) -> None:
     man = out / 'study.json'
     if man.exists():
         old = json.loads(man.read_text())
+        if old.get('compiled') in ('c', 'numba'):      # written before numba was removed
+            old['compiled'] = True
         if old != spec.key():
             diff = {k: (old.get(k), v) for k, v in spec.key().items() if old.get(k) != v}
             raise ValueError(f'{out} holds a study with other settings (was, now): {diff}; '
@@ -505,12 +508,11 @@ def main(argv=None) -> int:
                     help='--engine dask: the scheduler of an existing cluster, e.g. '
                          'tcp://10.0.0.5:8786 (default: a local cluster on 127.0.0.1)')
     ap.add_argument('--compiled', action='store_true',
-                    help='run the iblf chunks on the compiled engine (numba unless '
-                         '--compiled-engine says otherwise; agrees with the numpy path to '
-                         'about 1e-9)')
-    ap.add_argument('--compiled-engine', choices=('numba', 'c'), default=None,
-                    help='the compiled engine of the iblf chunks (implies --compiled): numba '
-                         '(default) or c (built by the system C compiler)')
+                    help='run the iblf chunks on the compiled C engine (agrees with the '
+                         'numpy path to about 1e-9)')
+    ap.add_argument('--compiled-engine', choices=('c', 'numba'), default=None,
+                    help='implies --compiled; c is the one compiled engine (numba, the '
+                         'removed engine\'s name, runs c)')
     a = ap.parse_args(argv)
     laws = [s.strip() for s in a.laws.split(',') if s.strip()]
     bad = [k for k in laws if k not in LAWS]
@@ -523,8 +525,7 @@ def main(argv=None) -> int:
             a.limit = DEFAULT_LIMIT
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
                          tuple(a.noise), a.reference,
-                         'c' if a.compiled_engine == 'c' else bool(a.compiled
-                                                                   or a.compiled_engine))
+                         bool(a.compiled or a.compiled_engine))
         sc = study_scenario(spec)
     except (ScenarioError, ValueError) as exc:
         print(f'study: {exc}', file=sys.stderr)

@@ -1,21 +1,27 @@
-"""The C engine: ``sim_plant/cengine.c`` built by the system C compiler, loaded with ctypes.
+"""The C engine: ``engine.c`` (beside this file) built by the C compiler, loaded with ctypes.
 
-``simulate --engine c``, ``simulate_batch_fast(..., engine='c')``, ``study --compiled-engine
-c``. The kernels are those of the numba engine (``sim_plant/fast_numba.py``) written in C,
-expression by expression; ``sim_plant.fast`` prepares the arrays, draws the noise and builds
-the log for both. Why C through ctypes: a process that runs one simulation pays numba's
-import and the load of its cached kernels (0.7 s together) before it computes anything; a
-shared library built once loads in a few milliseconds, and ctypes comes with Python.
+``simulate`` (by default, or ``--engine c``), ``simulate_batch_fast``, ``study --compiled``.
+``batch`` prepares the arrays, draws the noise and builds the log. Why C through ctypes: a
+shared library loads in a few milliseconds, and ctypes comes with Python (the numba engine it
+replaced paid 0.7 s of import and cache load per process; docs/engines.md).
 
-The library is built on first use with ``$IBNLF_CC`` (else ``$CC``, else ``cc`` or
-``gcc``) and ``-O2 -shared -fPIC -ffp-contract=off`` (IEEE arithmetic as numpy's: no
--ffast-math, no fused multiply-adds, so the results match the numpy path to 1e-9) into
-``$IBNLF_CACHE_DIR``, else ``$XDG_CACHE_HOME/ibnlf_ros``, else ``~/.cache/ibnlf_ros``, named
-by a hash of the source, the compiler and the flags: a changed source builds a new library.
-The build writes a temporary file in that directory and renames it into place, so two
-processes building at once cannot leave a torn library behind. Without a compiler the
-engine raises ``CompilerNotFoundError`` naming what it looked for (``--engine numba`` needs
-none).
+Where the library comes from:
+
+- **Built with the package.** ``setup.py``'s ``build_py`` (what ``colcon build`` and ``pip
+  install`` run) compiles it next to this file as ``libibnlf_engine.so``, with a key file
+  holding the hash of the source and flags it was built from. An installed package loads it
+  and compiles nothing. Without a compiler the build warns and goes on (the ROS nodes need no
+  C engine); the engine then says what it looked for when asked to run.
+- **In a source tree** (tests, ``python -m`` from a checkout) it is built on first use into
+  ``$IBNLF_CACHE_DIR``, else ``$XDG_CACHE_HOME/ibnlf_ros``, else ``~/.cache/ibnlf_ros``,
+  named by a hash of the source, the compiler and the flags: a changed source builds a new
+  library. The build writes a temporary file in that directory and renames it into place, so
+  two processes building at once cannot leave a torn library behind.
+
+The compiler is ``$IBNLF_CC``, else ``$CC``, else ``cc`` or ``gcc``, with ``-O2 -shared -fPIC
+-ffp-contract=off`` (IEEE arithmetic as numpy's: no -ffast-math, no fused multiply-adds, so
+the results match the numpy path to 1e-9). Without one the engine raises
+``CompilerNotFoundError`` naming what it looked for.
 """
 
 from __future__ import annotations
@@ -27,12 +33,11 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
-
 __all__ = ['CompilerNotFoundError', 'CompileError', 'library', 'library_path', 'available',
-           'block', 'FLAGS', 'SOURCE']
+           'block', 'build_packaged', 'loaded_from', 'FLAGS', 'SOURCE', 'PACKAGED']
 
-SOURCE = Path(__file__).with_name('cengine.c')
+SOURCE = Path(__file__).with_name('engine.c')
+PACKAGED = Path(__file__).with_name('libibnlf_engine.so')     # built with the package
 FLAGS = ('-O2', '-shared', '-fPIC', '-ffp-contract=off')
 LIBS = ('-lm',)
 
@@ -42,7 +47,7 @@ class CompilerNotFoundError(RuntimeError):
 
 
 class CompileError(RuntimeError):
-    """The C compiler failed on cengine.c."""
+    """The C compiler failed on engine.c."""
 
 
 def compiler() -> str:
@@ -67,7 +72,35 @@ def library_path(source: bytes | None = None) -> Path:
     # architecture, or a compiler upgraded in place, gets its own library
     h.update('\0'.join((cc, shutil.which(cc) or '', os.uname().machine) + FLAGS + LIBS
                        + (sys.platform,)).encode())
-    return cache_dir() / f'cengine-{h.hexdigest()[:20]}.so'
+    return cache_dir() / f'ibnlf-engine-{h.hexdigest()[:20]}.so'
+
+
+def packaged_key(source: bytes) -> str:
+    """What the package's library was built from: the source and the flags."""
+    return hashlib.sha256(source + '\0'.join(FLAGS + LIBS).encode()).hexdigest()
+
+
+def _key_file(lib: Path) -> Path:
+    return lib.with_suffix('.key')
+
+
+def build_packaged(dest: Path) -> Path:
+    """Build the library into ``dest`` (a package directory) with its key: what setup.py's
+    build runs. Raises ``CompilerNotFoundError`` or ``CompileError``."""
+    source = _read_source()
+    dest = Path(dest)
+    target = build(source, dest / PACKAGED.name)
+    _key_file(target).write_text(packaged_key(source) + '\n')
+    return target
+
+
+def _packaged(source: bytes) -> Path | None:
+    """The package's library if it is there and was built from this source."""
+    try:
+        key = _key_file(PACKAGED).read_text().strip()
+    except OSError:
+        return None
+    return PACKAGED if key == packaged_key(source) and PACKAGED.is_file() else None
 
 
 def _read_source() -> bytes:
@@ -89,7 +122,7 @@ def _find_compiler() -> str:
         raise CompilerNotFoundError(
             f'--engine c needs a C compiler: {cc!r} ({how}) was not found on PATH; expected an '
             f'executable C compiler such as cc or gcc (Debian: apt-get install gcc), or '
-            f'IBNLF_CC=/path/to/compiler. --engine numba needs no compiler.')
+            f'IBNLF_CC=/path/to/compiler; or --engine numpy, which needs none.')
     return path
 
 
@@ -100,7 +133,7 @@ def build(source: bytes, target: Path) -> Path:
     cc = _find_compiler()
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix='.cengine-', suffix='.so', dir=target.parent)
+        fd, tmp = tempfile.mkstemp(prefix='.ibnlf-engine-', suffix='.so', dir=target.parent)
     except OSError as exc:
         raise CompileError(f'the C engine\'s build cache {target.parent} is not writable '
                            f'({exc}); expected a writable directory: set IBNLF_CACHE_DIR or '
@@ -137,31 +170,51 @@ _D = ctypes.c_double
 _P = ctypes.c_void_p
 
 
+_FROM = None
+
+
+def loaded_from() -> Path | None:
+    """The file the loaded library came from (None before ``library()``)."""
+    return _FROM
+
+
 def library() -> ctypes.CDLL:
-    """The loaded C engine, built first if this source has no library yet."""
-    global _LIB
+    """The loaded C engine: the package's library, else the cache's (built first if this
+    source has none yet)."""
+    global _LIB, _FROM
     if _LIB is None:
         source = _read_source()
-        path = library_path(source)
-        if not path.is_file():
-            build(source, path)
-        try:
-            lib = ctypes.CDLL(str(path))
-        except OSError:                    # not loadable here (a home shared by other
-            build(source, path)            # machines): build it again, once
-            lib = ctypes.CDLL(str(path))
+        lib = None
+        path = _packaged(source)
+        if path is not None:
+            try:
+                lib = ctypes.CDLL(str(path))
+            except OSError:                # not loadable here: fall back on the cache
+                lib = None
+        if lib is None:
+            path = library_path(source)
+            if not path.is_file():
+                build(source, path)
+            try:
+                lib = ctypes.CDLL(str(path))
+            except OSError:                    # not loadable here (a home shared by other
+                build(source, path)            # machines): build it again, once
+                lib = ctypes.CDLL(str(path))
         f = lib.ibnlf_block
         f.restype = ctypes.c_int
         f.argtypes = ([_I64] * 5 + [_P] * 11 + [_I64] + [_P] * 3 + [_I64] * 2 + [_P]
                       + [_I64] + [_P] + [_I64] + [_P] * 3 + [_I64] + [_P] * 6 + [_D] * 3
                       + [_P] * 5 + [_I64] * 3 + [_P] * 2 + [_I64] * 2)
-        _LIB = lib
+        _LIB, _FROM = lib, path
     return _LIB
 
 
 def available() -> bool:
     """Whether the C engine can run: its library is built, or a compiler is there to build it."""
-    if library_path().is_file():
+    if _LIB is not None:
+        return True
+    source = _read_source()
+    if _packaged(source) is not None or library_path(source).is_file():
         return True
     try:
         _find_compiler()
@@ -171,6 +224,7 @@ def available() -> bool:
 
 
 def _ptr(a) -> int:
+    import numpy as np
     # the kernels index raw C-ordered memory: anything else would be read wrongly
     if not (a.flags.c_contiguous and a.dtype in (np.float64, np.int64, np.uint8, np.bool_)):
         raise ValueError(f'the C engine needs C-contiguous float64/int64/bool arrays, got '
@@ -179,7 +233,7 @@ def _ptr(a) -> int:
 
 
 def block(st, k0: int, nb: int, nq, nv) -> None:
-    """Samples k0 .. k0 + nb - 1 of the prepared run ``st`` (``sim_plant.fast.prepare``),
+    """Samples k0 .. k0 + nb - 1 of the prepared run ``st`` (``ibnlf_ros.offline.engine.batch.prepare``),
     robots split over up to ``os.cpu_count()`` threads (ctypes releases the GIL)."""
     f = library().ibnlf_block
     n = st.n

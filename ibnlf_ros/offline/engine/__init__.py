@@ -1,0 +1,1 @@
+"""The compiled C engine of the offline closed loop (``engine.c``), held to the numpy path."""
