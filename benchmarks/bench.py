@@ -277,9 +277,9 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1) -> dict:
 # -- 3 and 4. offline and batched -----------------------------------------------------------
 
 def bench_offline(quick: bool) -> dict:
-    from ibnlf_ros.scenario import load_scenario
     from ibnlf_ros.offline.montecarlo import sample_initial_states
     from ibnlf_ros.offline.simulate import simulate, simulate_batch
+    from ibnlf_ros.scenario import load_scenario
     dur = 1.0 if quick else 2.0
     sc = load_scenario('paper', dur)
     t0 = time.perf_counter()
@@ -337,10 +337,10 @@ def _step_cost(nodes: int, exps: int, factors: int, substeps: int) -> tuple[int,
 
 
 def bench_fast(quick: bool) -> dict:
-    from ibnlf_ros.scenario import load_scenario
     from ibnlf_ros.offline.engine.batch import simulate_batch_fast
     from ibnlf_ros.offline.montecarlo import sample_initial_states
     from ibnlf_ros.offline.simulate import simulate_batch
+    from ibnlf_ros.scenario import load_scenario
     n = 512
     dur = 0.2 if quick else 1.0
     tuned = load_scenario('tuned', dur)
@@ -349,31 +349,24 @@ def bench_fast(quick: bool) -> dict:
     steps = n * (round(dur / 0.001) + 1)
     t0 = time.perf_counter()
     simulate_batch_fast(tuned.with_duration(0.01), q0, np.zeros_like(q0), pay, record=False)
-    warm = time.perf_counter() - t0                   # compile, or load the on-disk cache
-    fast_runs = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        log = simulate_batch_fast(*args, record=False, timing=True)
-        fast_runs.append(time.perf_counter() - t0)
-    simulate_batch_fast(tuned.with_duration(0.01), q0, np.zeros_like(q0), pay, record=False,
-                        engine='c')                   # build the library, or load it
+    warm = time.perf_counter() - t0                   # build the library, or load it
     c_runs = []
     for _ in range(3):
         t0 = time.perf_counter()
-        simulate_batch_fast(*args, record=False, engine='c')
+        log = simulate_batch_fast(*args, record=False, timing=True)
         c_runs.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     simulate_batch(*args, record=False)
     numpy_s = time.perf_counter() - t0
-    fast_rate = steps / float(np.median(fast_runs))
     c_rate = steps / float(np.median(c_runs))
     numpy_rate = steps / numpy_s
     per_block = log['summary']['step_seconds'] / n         # one robot-step, per block
     from ibnlf_ros.core.rbf import RBFNetwork
     from ibnlf_ros.offline.engine.batch import _factor
     rbf = RBFNetwork(tuned.controller_params.nn)
-    kidx = np.flatnonzero(rbf._k != 0.0)
-    use, _, _, counts = _factor(rbf._ck, kidx)
+    layout = rbf.layout()
+    kidx = np.flatnonzero(layout.scale != 0.0)
+    use, _, _, counts = _factor(layout.centres, kidx)
     nodes = tuned.controller_params.nn.nodes
     flops, nbytes = _step_cost(nodes, int(counts.sum()) if use else nodes,
                                kidx.size if use else 2 * kidx.size + 3, 4)
@@ -389,23 +382,23 @@ def bench_fast(quick: bool) -> dict:
     batched = {
         'scenario': 'tuned', 'robots': n, 'rbf_nodes': tuned.controller_params.nn.nodes,
         'sim_seconds': dur, 'warm_up_s': warm,
-        'numba_robot_steps_per_second': fast_rate, 'numba_runs_s': fast_runs,
         'c_robot_steps_per_second': c_rate, 'c_runs_s': c_runs,
-        'numpy_robot_steps_per_second': numpy_rate, 'ratio_numba_to_numpy': fast_rate / numpy_rate,
-        'ratio_c_to_numpy': c_rate / numpy_rate,
-        'numba_robot_step_us': stats(per_block), 'target_robot_steps_per_second': 300000,
+        'numpy_robot_steps_per_second': numpy_rate, 'ratio_c_to_numpy': c_rate / numpy_rate,
+        'c_robot_step_us': stats(per_block), 'target_robot_steps_per_second': 300000,
         'rbf_factored': use, 'flops_per_robot_step': flops, 'bytes_per_robot_step': nbytes,
-        'achieved_gflops': fast_rate * flops / 1e9,
-        'achieved_gbytes_per_second': fast_rate * nbytes / 1e9,
+        'achieved_gflops': c_rate * flops / 1e9,
+        'achieved_gbytes_per_second': c_rate * nbytes / 1e9,
         'numpy_copy_gbytes_per_second': stream, **peak}
     if peak.get('peak_gflops'):
         batched['share_of_peak'] = batched['achieved_gflops'] / peak['peak_gflops']
-    # the whole process: simulate paper --duration 10 --no-figure, numpy, numba and C, in
-    # rounds (one of each per round, so that a change of load hits all three alike), after
-    # one warm-up run of each that fills the caches: numba's kernels, the C library and the
-    # bytecode (PYTHONDONTWRITEBYTECODE, if the caller's environment sets it, is dropped
-    # for these processes, as a user's shell does not set it: without it every process
-    # compiles the project's modules from source, 30-60 ms)
+    # the whole process: simulate paper --duration 10 as a user types it (no --engine: the
+    # compiled engine by default), beside --engine numpy and --engine c, without and with
+    # the figure, in rounds (one of each per round, so that a change of load hits all alike),
+    # after one warm-up run of each that fills the caches: the C library (a source tree
+    # builds it into the cache; an installed package carries it) and the bytecode
+    # (PYTHONDONTWRITEBYTECODE, if the caller's environment sets it, is dropped for these
+    # processes, as a user's shell does not set it: without it every process compiles the
+    # project's modules from source, 30-60 ms)
     whole = {}
     env = {k: v for k, v in os.environ.items() if k != 'PYTHONDONTWRITEBYTECODE'}
     sim_s = 2.0 if quick else 10.0
@@ -415,37 +408,46 @@ def bench_fast(quick: bool) -> dict:
         subprocess.run(argv, cwd=ROOT, check=True, capture_output=True, env=e)
         return time.perf_counter() - t0
 
+    cases = {'typed_s': ([], True), 'numpy_s': (['--engine', 'numpy'], True),
+             'c_s': (['--engine', 'c'], True), 'typed_figure_s': ([], False),
+             'numpy_figure_s': (['--engine', 'numpy'], False)}
     with tempfile.TemporaryDirectory() as tmp:
-        def run(engine, e=env, seconds=sim_s):
-            return timed([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--duration',
-                          f'{seconds:g}', '--out', f'{tmp}/{engine}', '--no-figure',
-                          '--engine', engine], e)
-        run('numba')                                      # the warm-up runs
-        run('c')
-        run('numpy', seconds=0.1)
+        def run(key, seconds=sim_s):
+            extra, no_figure = cases[key]
+            return timed([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper',
+                          '--duration', f'{seconds:g}', '--out', f'{tmp}/{key}', *extra]
+                         + (['--no-figure'] if no_figure else []))
+        for key in cases:                                   # the warm-up runs
+            run(key, seconds=0.1)
         rounds = 1 if quick else 3
-        for key in ('numpy_s', 'numba_s', 'c_s'):
+        for key in cases:
             whole[key] = []
         for _ in range(rounds):
-            whole['numpy_s'].append(run('numpy'))
-            whole['numba_s'].append(run('numba'))
-            whole['c_s'].append(run('c'))
-        whole['c_s'] += [run('c') for _ in range(2)]
+            for key in cases:
+                whole[key].append(run(key))
+        # the figure alone, from the run the last process wrote
+        from ibnlf_ros.analysis.report import write_figure
+        run_npz = dict(np.load(f'{tmp}/typed_figure_s/run.npz'))
+        figs = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            write_figure(f'{tmp}/fig.png', [dict(run_npz, label='paper')], title='paper')
+            figs.append(time.perf_counter() - t0)
+        whole['figure_alone_s'] = float(np.median(figs))
         # what any such process pays before it simulates: the floor of the C figure
         py = sys.executable
-        whole['python_numpy_numba_import_s'] = timed([py, '-c', 'import numpy, numba, yaml'])
         for key, code in (('python_start_s', 'pass'), ('python_numpy_import_s', 'import numpy'),
-                          ('python_import_sim_plant_simulate_s', 'import ibnlf_ros.offline.simulate')):
+                          ('python_import_simulate_s', 'import ibnlf_ros.offline.simulate')):
             whole[key] = float(np.median([timed([py, '-c', code]) for _ in range(5)]))
-    med = {k: float(np.median(whole[k])) for k in ('numpy_s', 'numba_s', 'c_s')}
+    med = {k: float(np.median(whole[k])) for k in cases}
     whole['median_s'] = med
-    whole['ratio_numpy_to_numba'] = med['numpy_s'] / med['numba_s']
+    whole['ratio_numpy_to_typed'] = med['numpy_s'] / med['typed_s']
     whole['ratio_numpy_to_c'] = med['numpy_s'] / med['c_s']
-    whole['ratio_numba_to_c'] = med['numba_s'] / med['c_s']
+    whole['ratio_numpy_to_typed_with_figure'] = med['numpy_figure_s'] / med['typed_figure_s']
     # the best any process importing numpy and the project could do: no work at all
-    whole['ratio_numpy_to_import_floor'] = (med['numpy_s']
-                                            / whole['python_import_sim_plant_simulate_s'])
-    whole['target_ratio'] = 20.0
+    whole['ratio_numpy_to_import_floor'] = med['numpy_s'] / whole['python_import_simulate_s']
+    whole['targets'] = {'ratio_numpy_to_typed': 13.0, 'ratio_numpy_to_typed_with_figure': 3.0,
+                        'figure_alone_s': 1.5}
     whole['sim_seconds'] = sim_s
     whole['bytecode_caches'] = True
     return {'batched': batched, 'simulate_paper_whole_process': whole}
@@ -881,7 +883,7 @@ def main(argv=None) -> int:
         progress('offline simulation and batched Monte Carlo')
         out['offline'] = bench_offline(a.quick)
     if 'fast' in want:
-        progress('compiled engines (numba, C) beside the numpy path')
+        progress('the compiled C engine beside the numpy path')
         out['fast_engine'] = bench_fast(a.quick)
     rate = None
     if 'pingpong' in want or 'lockstep' in want:

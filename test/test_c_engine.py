@@ -132,8 +132,9 @@ def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, c_cac
     env_out = {}
     for engine in ('numpy', 'c'):
         out = tmp_path / engine
-        r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--duration',
-                            '0.5', '--engine', engine, '--no-figure', '--out', str(out)],
+        r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper',
+                            '--duration', '0.5', '--engine', engine, '--no-figure', '--out',
+                            str(out)],
                            capture_output=True, text=True, timeout=300,
                            env={**os.environ, 'IBNLF_CACHE_DIR': str(c_cache)})
         assert r.returncode == 0, r.stderr
@@ -152,7 +153,7 @@ def test_simulate_cli_c_engine_writes_what_the_numpy_path_writes(tmp_path, c_cac
     mb = json.loads((env_out['c'] / 'metrics.json').read_text())
     assert ma.keys() == mb.keys()
     for k in ma:
-        if k == 'wall_time':
+        if k in ('wall_time', 'engine'):
             continue
         if isinstance(ma[k], (str, bool)) or ma[k] is None:
             assert ma[k] == mb[k], k

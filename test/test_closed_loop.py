@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from ibnlf_ros.core.metrics import METRIC_KEYS
-from ibnlf_ros.scenario import load_scenario
 from ibnlf_ros.offline.montecarlo import run_montecarlo
 from ibnlf_ros.offline.safety import with_limits
 from ibnlf_ros.offline.simulate import metrics_of, simulate, simulate_batch
+from ibnlf_ros.scenario import load_scenario
 
 
 @pytest.fixture(scope='module')
@@ -68,8 +68,9 @@ def test_montecarlo_random_starts_and_payloads_never_violate(tuned):
 
 def test_simulate_command_writes_the_contract(tmp_path):
     out = tmp_path / 'sim'
-    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--out', str(out),
-                          '--duration', '1.5'], capture_output=True, text=True, timeout=300)
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'paper', '--out',
+                          str(out), '--duration', '1.5'], capture_output=True, text=True,
+                         timeout=300)
     assert res.returncode == 0, res.stderr
     assert 'RMS z (window)' in res.stdout and 'sim time' in res.stderr
     m = json.loads((out / 'metrics.json').read_text())
@@ -135,9 +136,9 @@ def test_90N_outside_the_condition_still_keeps_the_box():
 
 def test_110N_beyond_the_limit_leaves_the_box_is_reported_with_exit_4_and_pushed_back(tmp_path):
     # 110 N outward on the prismatic joint against a limit of 100: no law can hold it
-    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'limits-110N', '--out',
-                          str(tmp_path), '--duration', '3'], capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'limits-110N',
+                          '--out', str(tmp_path), '--duration', '3'], capture_output=True,
+                         text=True, timeout=300)
     assert res.returncode == 4, (res.returncode, res.stdout[-2000:], res.stderr[-2000:])
     assert 'LEFT THE BOX' in res.stdout and 'LEFT THE BOX' in res.stderr
     assert 'the actuators could not hold it' in res.stdout

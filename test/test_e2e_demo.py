@@ -13,8 +13,8 @@ from rosutil import LIB, Procs, new_domain, pid_alive, require_install
 
 from ibnlf_ros.analysis.analyze import load_run
 from ibnlf_ros.core.metrics import METRIC_KEYS
-from ibnlf_ros.scenario import load_scenario
 from ibnlf_ros.offline.simulate import metrics_of, simulate
+from ibnlf_ros.scenario import load_scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)

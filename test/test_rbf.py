@@ -84,3 +84,18 @@ def test_input_scale_multiplies_zero_ignores_an_input_and_two_halves_the_width()
     # w = 2 reaches at dz = 0.5 what w = 1 reaches at dz = 1: half as wide along that input
     assert s_along(2.0, 4, 0.5) == pytest.approx(s_along(1.0, 4, 1.0), rel=1e-15)
     assert s_along(2.0, 4, 1.0) < s_along(1.0, 4, 1.0)
+
+
+def test_the_layout_is_the_evaluated_form():
+    """What a compiled engine reads: s_j(Z) = exp(-|k o Z - c_j|^2), from the public layout."""
+    p = RBFParams(nodes=27, centers='grid', grid_inputs=(0, 1, 2), width=4.0,
+                  input_scale=np.linspace(0.5, 2.0, 12))
+    net = RBFNetwork(p)
+    lay = net.layout()
+    assert lay.scale.shape == (12,) and lay.centres.shape == (27, 12)
+    Z = np.random.default_rng(3).normal(size=(5, 12))
+    direct = np.exp(-np.sum((Z[:, None, :] * lay.scale - lay.centres) ** 2, axis=-1))
+    np.testing.assert_allclose(net(Z), direct, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(lay.centres_sq, np.sum(lay.centres ** 2, axis=1), rtol=1e-15)
+    lay.centres[:] = 0.0                                   # a copy: the network is untouched
+    np.testing.assert_allclose(net(Z), direct, rtol=1e-12, atol=1e-300)

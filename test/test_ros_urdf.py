@@ -19,9 +19,9 @@ from visualization_msgs.msg import Marker
 from ibnlf_ros.analysis.analyze import load_run
 from ibnlf_ros.core.kinematics import read_urdf
 from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time, trajectory_to_msg
+from ibnlf_ros.offline.simulate import simulate
 from ibnlf_ros.params.controller import kinematics_from
 from ibnlf_ros.scenario import load_scenario
-from ibnlf_ros.offline.simulate import simulate
 
 pytestmark = pytest.mark.ros
 PANDA_URDF = 'package://example-robot-data/robots/panda_description/urdf/panda.urdf'

@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 
 from ibnlf_ros.core.kinematics import RRPKinematics
-from sim_plant.config import PlantConfig
-from sim_plant.dynamics import RRPDynamics
 from ibnlf_ros.offline.safety import (
     FEASIBLE_FRACTION,
     disturbance_bound,
@@ -19,6 +17,8 @@ from ibnlf_ros.offline.safety import (
     run_study,
     with_limits,
 )
+from sim_plant.config import PlantConfig
+from sim_plant.dynamics import RRPDynamics
 
 
 @pytest.fixture(scope='module')

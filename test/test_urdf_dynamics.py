@@ -127,8 +127,8 @@ def test_payload_is_a_point_mass_at_the_tip():
 def test_panda_scenario_learns_inside_the_box():
     """`simulate panda` (20 s): no violation, and the NN learns (the error of the last 4 s
     far below that of the first 4 s)."""
-    from ibnlf_ros.scenario import load_scenario
     from ibnlf_ros.offline.simulate import metrics_of, simulate
+    from ibnlf_ros.scenario import load_scenario
     sc = load_scenario('panda')
     run = simulate(sc)
     m = metrics_of(sc, run)

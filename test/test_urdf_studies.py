@@ -12,8 +12,6 @@ import numpy as np
 import pytest
 
 from ibnlf_ros.core.errors import ScenarioError
-from ibnlf_ros.scenario import load_scenario
-from sim_plant.config import PlantConfig
 from ibnlf_ros.offline.montecarlo import SIGMA_MIN, sample_initial_states
 from ibnlf_ros.offline.safety import (
     FEASIBLE_FRACTION,
@@ -26,6 +24,8 @@ from ibnlf_ros.offline.safety import (
 from ibnlf_ros.offline.safety import main as safety_main
 from ibnlf_ros.offline.study import StudySpec, study_scenario
 from ibnlf_ros.offline.study import main as study_main
+from ibnlf_ros.scenario import load_scenario
+from sim_plant.config import PlantConfig
 from sim_plant.urdf_dynamics import UrdfDynamics
 
 NOISE = (1e-4, 1e-3)

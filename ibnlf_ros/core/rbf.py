@@ -21,13 +21,14 @@ its width there). The default 1 leaves Z as it is.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from .errors import ParameterError
 from .validate import axis_vector
 
-__all__ = ['RBFParams', 'RBFNetwork', 'LAYOUTS', 'N_INPUTS']
+__all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'N_INPUTS']
 
 N_INPUTS = 12
 LAYOUTS = ('literal', 'grid', 'halton', 'random')
@@ -118,6 +119,15 @@ def _van_der_corput(n: int, base: int, skip: int) -> np.ndarray:
     return out
 
 
+class RBFLayout(NamedTuple):
+    """The network in the form it is evaluated in: s_j(Z) = exp(-|k o Z - c_j|^2), with
+    k = input_scale / eta (``scale``, (12,)), c_j = k o mu_j (``centres``, (l, 12)) and
+    |c_j|^2 (``centres_sq``, (l,)). What a compiled engine reads."""
+    scale: np.ndarray
+    centres: np.ndarray
+    centres_sq: np.ndarray
+
+
 class RBFNetwork:
     """Vectorised evaluation of S(Z) for Z of shape (..., 12)."""
 
@@ -132,6 +142,13 @@ class RBFNetwork:
     @property
     def nodes(self) -> int:
         return self.params.nodes
+
+    def layout(self) -> RBFLayout:
+        """The scaled centres the evaluation uses (C-contiguous copies: a reader may keep
+        them)."""
+        return RBFLayout(np.ascontiguousarray(self._k, dtype=float).copy(),
+                         np.ascontiguousarray(self._ck, dtype=float).copy(),
+                         np.ascontiguousarray(self._ck2, dtype=float).copy())
 
     def __call__(self, Z: np.ndarray) -> np.ndarray:
         """S(Z): shape (..., l). Uses |a - b|^2 = |a|^2 - 2 a.b + |b|^2 (one matmul)."""

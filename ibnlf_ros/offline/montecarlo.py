@@ -26,8 +26,8 @@ import numpy as np
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.scenario import Scenario, load_scenario
-
 from sim_plant.config import PlantConfig
+
 from .simulate import _progress_printer, simulate_batch
 
 __all__ = ['sample_initial_states', 'sample_urdf_configurations', 'SIGMA_MIN', 'run_montecarlo',

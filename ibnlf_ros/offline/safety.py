@@ -39,8 +39,8 @@ import numpy as np
 
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
-
 from sim_plant.config import PlantConfig
+
 from .montecarlo import sample_initial_states
 from .simulate import EXIT_LEFT_THE_BOX, simulate_batch
 

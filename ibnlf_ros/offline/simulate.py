@@ -23,7 +23,6 @@ from ibnlf_ros.analysis.report import format_table, write_figure, write_metrics
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.core.metrics import compute_metrics
 from ibnlf_ros.scenario import Scenario, load_scenario
-
 from sim_plant.config import PlantConfig
 
 __all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
@@ -90,7 +89,6 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     """
     # imported here, not at the top: the compiled engines' processes need neither
     from ibnlf_ros.core.baselines import make_law
-
     from sim_plant.arm import SimulatedArm
     cfg = PlantConfig(sc.plant)
     params = sc.controller_params

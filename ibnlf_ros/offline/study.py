@@ -44,8 +44,8 @@ import numpy as np
 from ibnlf_ros.core.baselines import LAWS
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
-
 from sim_plant.config import PlantConfig
+
 from .safety import DEFAULT_LIMIT, _disturbance, draw_feasible, is_rrp, with_limits
 from .simulate import simulate_batch
 
@@ -134,8 +134,8 @@ def study_scenario(spec: StudySpec) -> Scenario:
     """The scenario of the study: limits, noise and reference applied (noise seed per chunk)."""
     base = load_scenario(spec.scenario, spec.duration)
     if spec.compiled and not is_rrp(base):
-        raise ScenarioError(f'--compiled: the compiled engine (ibnlf_ros.offline.engine.batch) simulates the '
-                            f'RRP arm only; scenario {base.name} has the model '
+        raise ScenarioError(f'--compiled: the compiled engine (ibnlf_ros.offline.engine) '
+                            f'simulates the RRP arm only; scenario {base.name} has the model '
                             f'{base.plant.get("model", "rrp")!r} (robot '
                             f'{base.controller.get("robot", "rrp")!r}): run without --compiled')
     sc = with_limits(base, spec.limit, spec.noise, spec.duration or base.duration, spec.seed)

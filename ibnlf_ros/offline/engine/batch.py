@@ -40,7 +40,6 @@ import numpy as np
 from ibnlf_ros.core import saturation
 from ibnlf_ros.core.kinematics import make_kinematics
 from ibnlf_ros.core.rbf import RBFNetwork
-
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
@@ -135,8 +134,9 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         raise NotImplementedError(f'the compiled engine assumes the plant l1 ({dyn.l1}) of the '
                                   f'controller ({kin.l1})')
     rbf = RBFNetwork(p.nn)
-    ck, ck2 = np.ascontiguousarray(rbf._ck), np.ascontiguousarray(rbf._ck2)
-    kidx = np.flatnonzero(rbf._k != 0.0).astype(np.int64)     # inputs that count at all
+    layout = rbf.layout()
+    ck, ck2 = layout.centres, layout.centres_sq
+    kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count at all
     factored, fidx, fval, fcount = _factor(ck, kidx)
     brake = saturation.brake_parameters(p.effort_limit, p.safety_mass, p.kc)
     keep = saturation.keep_out_parameters(p.effort_limit, p.safety_mass, kin.l1)
@@ -147,7 +147,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         cp[r, :3] = v
     cp[10, :9] = [brake[0], brake[1], keep[0], keep[1], keep[2], keep[3], spin,
                   saturation.KEEP_OUT_ZONE, saturation.SPIN_GAIN]
-    cp[11, :] = rbf._k
+    cp[11, :] = layout.scale
     nodes = p.nn.nodes
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))

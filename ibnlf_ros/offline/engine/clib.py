@@ -233,7 +233,7 @@ def _ptr(a) -> int:
 
 
 def block(st, k0: int, nb: int, nq, nv) -> None:
-    """Samples k0 .. k0 + nb - 1 of the prepared run ``st`` (``ibnlf_ros.offline.engine.batch.prepare``),
+    """Samples k0 .. k0 + nb - 1 of the prepared run ``st`` (``batch.prepare``),
     robots split over up to ``os.cpu_count()`` threads (ctypes releases the GIL)."""
     f = library().ibnlf_block
     n = st.n
