@@ -1,4 +1,4 @@
-"""The performance figures of SPEC section 9, each beside its baseline in the same run.
+"""The performance figures of docs/performance.md, each beside its baseline in the same run.
 
 ``benchmarks/run [--quick] [--only NAME ...] [--save]`` prints one JSON document. Timings are
 medians and p99 with min and max; every figure has a ``ratio`` against a baseline measured

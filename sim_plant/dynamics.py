@@ -1,4 +1,4 @@
-"""Dynamics of the RRP arm (SPEC section 3): M(q) qdd + C(q, qd) qd + G(q) + F(qd) = tau.
+"""Dynamics of the RRP arm (docs/derivations.md): M(q) qdd + C(q, qd) qd + G(q) + F(qd) = tau.
 
 Constant model parameters (``RRPDynamicsParams``) are kept apart from the state. Every
 function takes arrays with optional leading batch dimensions: q has shape (..., 3).
@@ -159,7 +159,7 @@ class RRPDynamics:
     def _accel(self, q1, q2, q3, d1, d2, d3, t1, t2, t3, m3, sin, cos, tanh):
         s, c = sin(q2), cos(q2)
         l1 = self.l1
-        # M (SPEC section 3)
+        # M (docs/derivations.md)
         m11 = m3 * q3 * q3 * s * s + (self.m2 + m3) * l1 * l1 + self.I1
         m12 = m3 * q3 * l1 * c
         m13 = m3 * l1 * s

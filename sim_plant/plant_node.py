@@ -1,4 +1,4 @@
-"""The simulated robot node ``plant`` (SPEC section 6): lockstep or realtime.
+"""The simulated robot node ``plant`` (docs/topics.md): lockstep or realtime.
 
 - lockstep (deterministic): publish the state at t_k, wait for the one command that answers
   it, integrate to t_k + dt, publish /clock and the next state. A command answers the state

@@ -1,4 +1,5 @@
-"""Dynamics of any serial arm from its URDF, by Pinocchio (the plant side of issue 13).
+"""Dynamics of any serial arm from its URDF, by Pinocchio (the plant side of issue 13,
+docs/history.md).
 
 M(q) qdd + C(q, qd) qd + G(q) + F(qd) = tau, with the forward dynamics by the articulated-body
 algorithm (``pinocchio.aba``), friction per joint F = f_v qd + f_c tanh(qd / eps_c) (f_v, f_c

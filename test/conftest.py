@@ -1,4 +1,4 @@
-"""Shared fixtures. DDS stays on loopback in every test (SPEC section 10)."""
+"""Shared fixtures. DDS stays on loopback in every test (docs/ros-install.md)."""
 
 import os
 import sys

@@ -1,4 +1,5 @@
-"""The benchmark command still runs and prints its JSON (no timing is asserted, SPEC 9)."""
+"""The benchmark command still runs and prints its JSON (no timing is asserted,
+docs/performance.md)."""
 
 import json
 import subprocess

@@ -42,7 +42,7 @@ def test_paper_weights_stay_bounded_and_torque_matches_spec(paper, paper_run):
     m = metrics_of(paper, paper_run)
     assert m['weights_bounded']
     assert np.all(np.isfinite(paper_run['weight_norms']))
-    assert max(m['peak_tau']) == pytest.approx(57, abs=1.5)      # SPEC section 4: about 57
+    assert max(m['peak_tau']) == pytest.approx(57, abs=1.5)      # docs/scenarios.md: about 57
 
 
 @pytest.mark.slow
@@ -93,7 +93,7 @@ def test_simulate_refuses_an_unknown_scenario(tmp_path):
     assert "'paper'" in res.stderr and "'tuned'" in res.stderr
 
 
-# -- the box under actuator limits (issue 11) -------------------------------------------
+# -- the box under actuator limits (issue 11, docs/history.md) ------------------------------------
 
 # metrics of the paper preset before the saturation-aware law (commit 8c98301, AVX-512
 # numpy kernels): limits of 1000 never clip, so the law must reproduce them. Not to the last

@@ -1,7 +1,7 @@
 """The package in an ordinary colcon workspace, and package.xml for a real Jazzy install
-(issue 14): ``colcon build`` then ``colcon test`` with the package under ``src/``, the
-tests finding the installed package through the environment colcon gives them; every
-rosdep key of package.xml one that ros/rosdistro has."""
+(issue 14, docs/history.md): ``colcon build`` then ``colcon test`` with the package under ``src/``,
+the tests finding the installed package through the environment colcon gives them; every rosdep key
+of package.xml one that ros/rosdistro has."""
 
 import os
 import re

@@ -1,4 +1,5 @@
-"""The sampled control law: its equations, its discretisation and its safety (SPEC 2, 8)."""
+"""The sampled control law: its equations, its discretisation and its safety (docs/derivations.md,
+docs/safety.md)."""
 
 import numpy as np
 import pytest

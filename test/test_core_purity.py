@@ -1,4 +1,5 @@
-"""The core stays free of ROS, and the controller never sees the dynamics (STYLE: layers)."""
+"""The core stays free of ROS, and the controller never sees the dynamics (docs/architecture.md,
+layers)."""
 
 import ast
 from pathlib import Path

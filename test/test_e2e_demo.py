@@ -156,8 +156,8 @@ def test_metadata_has_the_keys_rosbag2_reads(demo):
 
 
 def test_analyze_compares_an_iblf_bag_with_a_blf_bag_recorded_through_the_nodes(demo, tmp_path):
-    """law:=blf through the real nodes (issue 12): its bag reproduces the offline blf run, and
-    `analyze` of the two bags gives one table with a column a law."""
+    """law:=blf through the real nodes (issue 12, docs/history.md): its bag reproduces the offline
+    blf run, and `analyze` of the two bags gives one table with a column a law."""
     from ibnlf_ros.offline.simulate import simulate_batch
     d = yaml.safe_load(load_scenario('paper').path.read_text())
     d['/**']['ros__parameters'].update(scenario='paper-blf', duration=3.0)

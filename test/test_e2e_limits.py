@@ -1,5 +1,6 @@
-"""The box under actuator limits through the real nodes (issue 11): inside the feasible set a
-disturbance and a payload step leave it intact; outside it, `demo` says so and exits 4."""
+"""The box under actuator limits through the real nodes (issue 11, docs/history.md): inside the
+feasible set a disturbance and a payload step leave it intact; outside it, `demo` says so and exits
+4."""
 
 import json
 import subprocess

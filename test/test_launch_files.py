@@ -1,4 +1,4 @@
-"""The launch files, without ros2launch (not installable here: SPEC section 10).
+"""The launch files, without ros2launch (not installable here: docs/ros-install.md).
 
 ``launch`` and ``launch_ros`` are replaced by stand-ins with the same module paths and
 names of the documented Jazzy API, which record what the files ask for. This checks what

@@ -1,4 +1,4 @@
-"""``play``: a bag published back through ROS (issue 14, SPEC section 7).
+"""``play``: a bag published back through ROS (issue 14 in docs/history.md; docs/playback.md).
 
 record -> play -> record gives the same messages, byte for byte, in the same order on every
 topic, and the same analysis; a topic whose type is not installed is played without, and

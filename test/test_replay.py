@@ -1,4 +1,5 @@
-"""``replay``: the recorded states through the core with the recorded or new gains (issue 14).
+"""``replay``: the recorded states through the core with the recorded or new gains (issue 14,
+docs/history.md).
 
 With the recorded gains the replay reproduces every recorded command to 1e-12: on a demo bag,
 and on a run whose reference came late (the controller held its position until then) and

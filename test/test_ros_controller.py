@@ -1,5 +1,5 @@
 """The controller node over DDS: one command per JointState, joints by name, live parameters,
-services, and what it does with bad input (SPEC sections 6 and 8)."""
+services, and what it does with bad input (docs/topics.md, docs/safety.md)."""
 
 import numpy as np
 import pytest

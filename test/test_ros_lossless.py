@@ -1,7 +1,7 @@
-"""A recorder stopped mid-run (SIGSTOP, 300 ms) in lockstep (issue 10): the bag holds every
-message of every topic, the plant's and the controller's (``lossless_outputs``), and reports
-no loss. Both ends are KEEP_ALL: the writers keep what the recorder has not acknowledged, and
-the recorder's readers reject what they cannot hold yet instead of overwriting it (with a
+"""A recorder stopped mid-run (SIGSTOP, 300 ms) in lockstep (issue 10, docs/history.md): the bag
+holds every message of every topic, the plant's and the controller's (``lossless_outputs``), and
+reports no loss. Both ends are KEEP_ALL: the writers keep what the recorder has not acknowledged,
+and the recorder's readers reject what they cannot hold yet instead of overwriting it (with a
 KEEP_LAST 1000 reader this lost 11-98 samples per topic in about 1 run of 3 under load)."""
 
 import os

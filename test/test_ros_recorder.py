@@ -1,5 +1,5 @@
 """The recorder and the analysis: live recording, SIGKILL, bad paths, a full disk, foreign and
-broken bags, comparisons and gain changes during a run (SPEC sections 7 and 8)."""
+broken bags, comparisons and gain changes during a run (docs/bags.md, docs/safety.md)."""
 
 import json
 import os

@@ -1,6 +1,6 @@
 """The node runtime as users meet it: one node per executable, remaps, Ctrl-C at any
 moment, the controller's lifecycle, the steady-clock stale check, stamp jumps, and a
-parameter set judged together with a reference (issue 9)."""
+parameter set judged together with a reference (issue 9, docs/history.md)."""
 
 import re
 import signal

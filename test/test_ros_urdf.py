@@ -1,5 +1,5 @@
 """Any arm through the ROS nodes: the panda scenario end to end, the URDF from the latched
-/robot_description topic, the markers, point targets (issue 13)."""
+/robot_description topic, the markers, point targets (issue 13, docs/history.md)."""
 
 import subprocess
 

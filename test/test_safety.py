@@ -1,4 +1,4 @@
-"""SPEC section 8, row by row, against the real nodes; then fault injection in a running
+"""docs/safety.md, row by row, against the real nodes; then fault injection in a running
 closed loop. Rows already covered elsewhere are named in the README's "Safety behaviour"."""
 
 import json

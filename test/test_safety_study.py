@@ -1,4 +1,4 @@
-"""The feasibility condition and the `safety` study (issue 11)."""
+"""The feasibility condition and the `safety` study (issue 11, docs/history.md)."""
 
 import csv
 import json

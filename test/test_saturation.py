@@ -1,4 +1,5 @@
-"""Barrier-first allocation under effort limits (issue 11): the pure pieces and the law."""
+"""Barrier-first allocation under effort limits (issue 11, docs/history.md): the pure pieces and
+the law."""
 
 from fractions import Fraction
 
@@ -124,7 +125,7 @@ def test_a_bad_safety_mass_is_refused_naming_it(bad):
 
 def test_push_back_gives_the_prismatic_joint_its_limit():
     # x3 beyond its bound: the old push scaled every joint by the most loaded one, so that
-    # joint 3 got a few newtons against a disturbance of 90 N (issue 11)
+    # joint 3 got a few newtons against a disturbance of 90 N (issue 11, docs/history.md)
     q = KIN.ik(np.array([0.2, 0.3, 1.32]))
     J = KIN.jacobian(q)[None]
     x = KIN.fk(q)[None]

@@ -1,4 +1,4 @@
-"""The controller's safety policy (SPEC section 8) as a pure object: milliseconds, no ROS."""
+"""The controller's safety policy (docs/safety.md) as a pure object: milliseconds, no ROS."""
 
 from types import SimpleNamespace
 

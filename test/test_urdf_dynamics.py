@@ -36,7 +36,7 @@ def _run(values, steps=1000, tau=None):
 @pytest.mark.parametrize('extra', [{}, {'payload': 0.4, 'payload_step_time': 0.5,
                                         'payload_step_mass': 0.3}])
 def test_rrp_urdf_plant_equals_the_hand_written_plant_over_one_second(extra):
-    """Same parameters (SPEC section 3, friction included), same RK4: 1 s apart by < 1e-9."""
+    """Same parameters (docs/derivations.md, friction included), same RK4: 1 s apart by < 1e-9."""
     q_rrp, dq_rrp = _run(dict(extra))
     q0 = PlantConfig({}).initial_state()[0].tolist()       # the paper's x(0) through IK
     q_urdf, dq_urdf = _run(dict(URDF_RRP, initial_space='joint', initial_position=q0,

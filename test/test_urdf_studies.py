@@ -1,4 +1,4 @@
-"""The safety and study commands on a URDF scenario (issue 13): the 7-joint Panda.
+"""The safety and study commands on a URDF scenario (issue 13, docs/history.md): the 7-joint Panda.
 
 Initial states inside the box and the joint limits, the sampled gravity bound against
 independent configurations, the batched URDF plant (a payload per run) against single runs,

@@ -2,7 +2,7 @@
 
 Each BAG is a rosbag2 directory (or a bare .mcap file) recorded from a run of the controller.
 A truncated MCAP (after a SIGKILL or power loss) is recovered and the recovery reported.
-Writes DIR/figure.png (Fig. 1: x with +-kc, z, tau, |W_i|), DIR/metrics.json (SPEC
+Writes DIR/figure.png (Fig. 1: x with +-kc, z, tau, |W_i|), DIR/metrics.json (docs/bags.md,
 section 5) and prints the table, with the messages the recorder lost. Several bags, or one
 bag whose gains changed during the run, give a side-by-side comparison table and an
 overlaid figure; metrics.json then holds a list under ``runs``.

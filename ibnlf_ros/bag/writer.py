@@ -1,6 +1,6 @@
 """rosbag2 directories with one MCAP file: writing (indexed, crash-safe) and recovering.
 
-Layout (SPEC section 7): ``DIR/metadata.yaml`` and ``DIR/<name>_0.mcap``, MCAP profile
+Layout (docs/bags.md): ``DIR/metadata.yaml`` and ``DIR/<name>_0.mcap``, MCAP profile
 ``ros2``, ``ros2msg`` schemas with full definitions, ``cdr`` messages, QoS profiles and type
 hashes in the channel metadata, as rosbag2's own MCAP plugin writes them.
 

@@ -4,7 +4,7 @@ Symbols (paper -> code): z = x - x_d (4), omega = dx - alpha (5), alpha (13), ph
 tau_x (19)-(20), W_hat -> ``W`` (3, l), p_hat (3,), S(Z) the RBF vector, Z = [x, dx, alpha,
 dalpha] (12,). The controller knows the kinematics (FK, J) and never the dynamics.
 
-Discretisation (SPEC section 2): at sample k, tau is computed from the measured (q, dq) and
+Discretisation (docs/derivations.md): at sample k, tau is computed from the measured (q, dq) and
 the reference at t_k and held until the next sample; W and p_hat follow forward Euler with
 the measured sample interval, i.e. at sample k they first advance by dt_k = t_k - t_{k-1}
 along the derivative computed at sample k-1, then the command is computed.
@@ -13,9 +13,9 @@ along the derivative computed at sample k-1, then the command is computed.
 batch dimension (N robots simulated together); a single robot uses shape (n,) for q, dq (n
 joints, the kinematic model's) and (3,) for the reference.
 
-Any arm (issue 13). The NN and the iBLF live in task space (3 axes), whatever the joint count
-n; only the map to the joints depends on the model: tau = J^T tau_x (19) for n = 3, and for a
-redundant arm (n > 3)
+Any arm (issue 13, docs/history.md). The NN and the iBLF live in task space (3 axes), whatever the
+joint count n; only the map to the joints depends on the model: tau = J^T tau_x (19) for n = 3, and
+for a redundant arm (n > 3)
 
     tau = J^T tau_x + N tau_0,   N = I - J^T (J J^T + lambda^2 I)^-1 J,
     tau_0 = nullspace_stiffness (posture - q) - nullspace_damping dq,
@@ -34,23 +34,22 @@ the supervisor reports a WARN. J^T tau_x itself needs no inverse and is finite e
 The box may sit anywhere: ``box_center`` c, |x_i - c_i| < kc_i; the iBLF, the brake, the
 push back and the NN's position inputs see x - c and x_d - c (c = 0 is the paper's box).
 
-Actuator limits (``saturation``; SPEC section 8, issue 11). The paper's law assumes unlimited
-effort. Here the command is split into a safety part tau_s = J^T (-phi + brake) and the
-tracking rest tau_t; tau_s is realised exactly while it fits the per-joint limits L_j and
-tracking is shortened along its own direction by the largest factor the limits allow; while
-the box brake or the keep-out wall acts, tracking first loses its components against it
-(``yield_to_safety``: the untrained tracking law could otherwise cancel the brake). The
-brake is a closed-form safety filter for the box: a square-root barrier on the approach speed,
-v_i <= sqrt(2 a (kc_i - |x_i|)) with a = 0.2 min_j L_j / safety_mass (Fisher and Annaswamy,
-arXiv:2409.19352, for integrators under input saturation), plus a stiff wall in the last 5 %
-of each half-width; the same brake and wall keep the RRP arm off its singular cylinder
-sqrt(x2^2 + x3^2) = 1.2 l1, where J loses rank and a task-space law loses its grip, and a
-joint-speed brake on the revolute joints above 0.8 sqrt(min L) rad/s stops the light arm from
-spinning up there before the NN has learned a joint-1 disturbance. It needs
-no model: only the kinematics, the limits and a bound on the mass. Within the limits and
-away from the walls the law is the paper's, bit for bit. Adaptation stops while
-tracking is shortened (the freeze form of anti-windup, as in the modified-error schemes for
-adaptive NN control under saturation), and restarts by itself.
+Actuator limits (``saturation``; docs/safety.md; issue 11 in docs/history.md). The paper's law
+assumes unlimited effort. Here the command is split into a safety part tau_s = J^T (-phi + brake)
+and the tracking rest tau_t; tau_s is realised exactly while it fits the per-joint limits L_j and
+tracking is shortened along its own direction by the largest factor the limits allow; while the box
+brake or the keep-out wall acts, tracking first loses its components against it
+(``yield_to_safety``: the untrained tracking law could otherwise cancel the brake). The brake is a
+closed-form safety filter for the box: a square-root barrier on the approach speed, v_i <= sqrt(2 a
+(kc_i - |x_i|)) with a = 0.2 min_j L_j / safety_mass (Fisher and Annaswamy, arXiv:2409.19352, for
+integrators under input saturation), plus a stiff wall in the last 5 % of each half-width; the same
+brake and wall keep the RRP arm off its singular cylinder sqrt(x2^2 + x3^2) = 1.2 l1, where J loses
+rank and a task-space law loses its grip, and a joint-speed brake on the revolute joints above 0.8
+sqrt(min L) rad/s stops the light arm from spinning up there before the NN has learned a joint-1
+disturbance. It needs no model: only the kinematics, the limits and a bound on the mass. Within the
+limits and away from the walls the law is the paper's, bit for bit. Adaptation stops while tracking
+is shortened (the freeze form of anti-windup, as in the modified-error schemes for adaptive NN
+control under saturation), and restarts by itself.
 
 Feasibility condition (what zero violations is promised for, and checked by the ``safety``
 study): for every joint, |d_j| + max over the box |G_j(q)| <= 0.8 L_j (d the external

@@ -11,7 +11,7 @@ The protocol (what the controller, the plant and the tools use):
 - ``guards``: 'rrp' for the paper's arm, whose singular cylinder and light spin the
   saturation module guards against (``core.saturation``); None for any other model.
 
-Two models: ``RRPKinematics``, the paper's RRP arm (SPEC section 3), hand-written, with IK;
+Two models: ``RRPKinematics``, the paper's RRP arm (docs/derivations.md), hand-written, with IK;
 joint order q = (q1, q2, q3) [rad, rad, m], task axis x1 vertical. ``UrdfKinematics``, any
 serial chain of revolute and prismatic joints from a URDF, through Pinocchio: x is the
 position of ``tip_frame`` in ``base_frame``.

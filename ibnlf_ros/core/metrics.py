@@ -1,4 +1,4 @@
-"""The metrics of SPEC section 5 from recorded arrays (no I/O; vectorised).
+"""The metrics of docs/bags.md from recorded arrays (no I/O; vectorised).
 
 Inputs are time series with time along axis 0: t (K,), x, x_ref, tau (K, 3), weight_norms
 (K, 3). ``metrics.json`` is a contract; its keys are listed in ``METRIC_KEYS``.
@@ -67,7 +67,7 @@ def compute_metrics(t, x, x_ref, tau, weight_norms, kc, scenario: str = '',
         'final_weight_norms': wn[-1].tolist(),
         'violations': int(np.count_nonzero(np.any(ratio >= 1.0, axis=1))),
         'settling_time': _settling(t, absz, SETTLE_FRACTION * kc),
-        # more keys (welcome per SPEC)
+        # more keys (welcome: docs/bags.md)
         'samples': int(t.size),
         'kc': kc.tolist(),
         **({'box_center': c.tolist()} if np.any(c) else {}),

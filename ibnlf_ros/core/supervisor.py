@@ -1,4 +1,4 @@
-"""The controller's safety policy (SPEC section 8) as a pure object: no ROS, no clock.
+"""The controller's safety policy (docs/safety.md) as a pure object: no ROS, no clock.
 
 The node converts messages and delegates every decision here; what comes back is a number
 (the adaptation interval, the effort of the fault action) and events, each a level and a

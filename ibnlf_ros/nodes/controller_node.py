@@ -1,8 +1,8 @@
-"""The iBLF-NN controller node ``ibnlf_controller`` (SPEC section 6): a thin, managed adapter.
+"""The iBLF-NN controller node ``ibnlf_controller`` (docs/topics.md): a thin, managed adapter.
 
 It converts messages to arrays, calls ``IblfController.step`` once per JointState with dt
 from the header stamps, and converts back. The control arithmetic lives in the core, the
-safety decisions (SPEC section 8) in ``core.supervisor``.
+safety decisions (docs/safety.md) in ``core.supervisor``.
 
 Threads (see ``hotpath``): the control sample runs in the main thread, served directly from
 /joint_states; parameters, references, services, lifecycle transitions and diagnostics run
@@ -71,7 +71,7 @@ PARAMETERS_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 PATH_POINTS = 500          # ~/reference_path: at most this many points a trajectory
-# topic -> the diagnostics field it carries (SPEC section 6)
+# topic -> the diagnostics field it carries (docs/topics.md)
 STATE_TOPICS = {
     'task_position': 'x', 'task_reference': 'x_ref', 'tracking_error': 'z',
     'velocity_error': 'omega', 'task_force': 'tau_x', 'weight_norms': 'weight_norms',

@@ -100,7 +100,7 @@ def gravity_samples(sc: Scenario, samples: int = GRAVITY_SAMPLES, seed: int = 20
 def gravity_bound(sc: Scenario, payload) -> np.ndarray:
     """max over the box |G_j(q)| per joint, (N, n), for payloads (N,).
 
-    RRP arm [N m, N m, N]: G = [0, -m3 g q3 sin q2, m3 g cos q2] (SPEC section 3). By the IK,
+    RRP arm [N m, N m, N]: G = [0, -m3 g q3 sin q2, m3 g cos q2] (docs/derivations.md). By the IK,
     q3 sin q2 = b = sqrt(x2^2 + x3^2 - l1^2) <= sqrt(kc2^2 + kc3^2 - l1^2), and
     |cos q2| <= 1, approached next to the unreachable cylinder.
 

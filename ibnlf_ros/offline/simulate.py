@@ -1,8 +1,8 @@
 """Offline closed loop: the controller core against the simulated arm, no ROS.
 
-Same discretisation as the ROS lockstep run (SPEC sections 2 and 4): at each sample t_k the
-measured state and the reference at t_k give the command, held while RK4 integrates to
-t_k + dt. Times are integer nanoseconds, as in the header stamps of the ROS run.
+Same discretisation as the ROS lockstep run (docs/derivations.md, docs/scenarios.md): at each
+sample t_k the measured state and the reference at t_k give the command, held while RK4 integrates
+to t_k + dt. Times are integer nanoseconds, as in the header stamps of the ROS run.
 
 ``simulate SCENARIO --out DIR [--duration S]`` writes DIR/metrics.json, DIR/figure.png and
 DIR/run.npz, and prints the metrics table. It exits with status 4 when the run left the box

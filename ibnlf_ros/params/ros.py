@@ -1,7 +1,7 @@
 """ROS side of the parameter schemas: declarations with descriptors, and whole-set validation.
 
 - rclpy enforces ranges only on scalar parameters, and read_only on every parameter; array
-  lengths, element bounds, choices and distinct names are checked here (SPEC section 10).
+  lengths, element bounds, choices and distinct names are checked here (docs/ros-install.md).
 - Integers are accepted wherever doubles are expected (``kz: [4, 4, 4]`` in a parameters file,
   ``ros2 param set /ibnlf_controller kz "[4, 4, 4]"``, ``state_timeout: 1``) and stored as
   doubles: rclpy itself refuses an INTEGER_ARRAY for a DOUBLE_ARRAY parameter. At start-up
