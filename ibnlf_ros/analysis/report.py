@@ -174,7 +174,10 @@ def write_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
         axs[3, i].set_xlabel('t [s]')
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    # a fixed layout: tight_layout measured every tick label of the 12 panels and took half
+    # of the figure's time (1.3 of 2.8 s on the CI machine); these margins fit the labels
+    fig.subplots_adjust(left=0.055, right=0.99, top=0.935 if title else 0.965, bottom=0.05,
+                        hspace=0.32, wspace=0.22)
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)
