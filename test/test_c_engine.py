@@ -76,6 +76,56 @@ def test_the_distance_form_of_the_layer_matches_too(tuned):
     agree(simulate_batch(sc, batch=2), simulate_batch_fast(sc, batch=2, engine='c'))
 
 
+def test_the_ctypes_records_are_laid_out_as_the_c_structs():
+    """sizeof, field names in order, offsetof and sizeof of every field, from the compiler."""
+    import ctypes
+    lib = cengine.library()
+    for record, cls in enumerate(cengine.RECORDS):
+        size, fields = cengine.c_layout(record, lib)
+        assert ctypes.sizeof(cls) == size, cls.__name__
+        assert [(name, getattr(cls, name).offset, getattr(cls, name).size)
+                for name, _ in cls._fields_] == fields, cls.__name__
+        assert cengine.layout_mismatches(cls, lib) == []
+    assert cengine.c_layout(len(cengine.RECORDS), lib) == (0, [])     # no record beyond
+
+
+def test_a_record_out_of_step_with_c_is_caught(monkeypatch):
+    """A field reordered, retyped or missing on the ctypes side is named (a narrower last
+    field that the padding hides from sizeof by its own size); library() refuses a library
+    whose records disagree."""
+    import ctypes
+    lib = cengine.library()
+    P = cengine.PlantParams
+    swapped = [P._fields_[1], P._fields_[0], *P._fields_[2:]]
+    narrow = [(n, ctypes.c_int32 if n == 'substeps' else t) for n, t in P._fields_]
+    single = [(n, ctypes.c_float if n == 'g' else t) for n, t in P._fields_]
+    short = P._fields_[:-1]
+    for fields, what in ((swapped, "PlantParams: fields ['I1', 'm2'"),
+                         (narrow, 'PlantParams.substeps: offset 96 size 4 in ctypes, offset 96 '
+                                  'size 8 in C'),
+                         (single, 'PlantParams.g: offset 56 size 4'),
+                         (short, 'PlantParams: sizeof 96 in ctypes, 104 in C')):
+        wrong = type('PlantParams', (ctypes.Structure,), {'_fields_': fields})
+        bad = cengine.layout_mismatches(wrong, lib, record=1)
+        assert any(what in m for m in bad), bad
+    wrong = type('PlantParams', (ctypes.Structure,), {'_fields_': swapped})
+    monkeypatch.setattr(cengine, 'RECORDS', (cengine.IblfParams, wrong, cengine.RbfLayout))
+    monkeypatch.setattr(cengine, '_LIB', None)
+    with pytest.raises(cengine.LayoutError, match=r"does not lay out its records .* "
+                                                  r"PlantParams: fields \['I1', 'm2'"):
+        cengine.library()
+    monkeypatch.setattr(cengine, '_LIB', None)
+
+
+def test_records_are_filled_by_name_every_field_once():
+    with pytest.raises(TypeError, match=r"missing \['substeps'\], not fields \['substep'\]"):
+        cengine.PlantParams.of(m2=1, I1=1, I2=1, l1=1, fv=0, fc=0, eps=1, g=9.8, dt=1e-3,
+                               effort_limit=10.0, substep=4)
+    r = cengine.PlantParams.of(m2=1, I1=2, I2=3, l1=4, fv=5, fc=6, eps=7, g=8, dt=9,
+                               effort_limit=[10, 11, 12], substeps=4)
+    assert (r.l1, list(r.effort_limit), r.substeps) == (4.0, [10.0, 11.0, 12.0], 4)
+
+
 def test_what_it_does_not_support_is_refused_by_name(paper):
     with pytest.raises(NotImplementedError, match="law iblf only, got 'pd'"):
         simulate_batch_fast(paper, law='pd', engine='c')

@@ -7,9 +7,12 @@ compiled: one loop per robot over the samples, no per-sample Python. The kernels
 expressions, same order, so they agree to rounding); ``clib`` builds and loads them with
 ctypes, and splits the robots over threads.
 
-This module holds the parameter packing (``prepare``), the noise drawn in numpy from the
-plant's generator, in blocks, in the order the numpy path draws it (``run``), and the log and
-summary of ``simulate_batch`` (``finish``). The numpy path stays the readable reference;
+This module holds the packing of a run (``prepare``): the constants into the named records
+of ``clib`` (``IblfParams`` for the controller, ``PlantParams`` for the arm, ``RbfLayout`` for
+the network, each the ctypes mirror of the C struct of that name, filled by field name) and
+the state into arrays; the noise drawn in numpy from the plant's generator, in blocks, in the
+order the numpy path draws it (``run``); and the log and summary of ``simulate_batch``
+(``finish``). The numpy path stays the readable reference;
 ``test/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and ``tuned`` scenarios
 and on runs where the safety filter of ``saturation`` acts.
 
@@ -104,8 +107,12 @@ def unsupported(sc, law: str = 'iblf') -> str | None:
 def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = True,
             disturbance=None, drop_every: int = 0, delay_steps: int = 0, law: str = 'iblf',
             track: int | None = None, step_disturbance=None) -> SimpleNamespace:
-    """Check what is supported and pack every array the kernels read and write (the state
-    of the run: ``run`` advances it, ``finish`` turns it into the log)."""
+    """Check what is supported and pack what the kernels read and write (the state of the
+    run: ``run`` advances it, ``finish`` turns it into the log): the constants as the records
+    ``params`` (``clib.IblfParams``), ``plant`` (``clib.PlantParams``) and ``net``
+    (``clib.RbfLayout``, pointing into ``ck``, ``ck2``, ``kidx``, ``fidx``, ``fval`` and
+    ``fcount``, which it keeps alive), the state and the outputs as arrays."""
+    from . import clib
     if drop_every or delay_steps:
         raise NotImplementedError('the compiled engine has no lost states or delays')
     if disturbance is not None:
@@ -128,7 +135,9 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         raise ValueError(f'q0 and dq0 must both be (N, 3), got {q.shape} and {dq.shape}')
     dyn = RRPDynamics(cfg.dynamics, None if payloads is None else np.asarray(payloads, float))
     m3s = np.broadcast_to(np.asarray(dyn.m3, dtype=float), (n,)).copy()
-    pl = np.array([dyn.m2, dyn.I1, dyn.I2, dyn.l1, dyn.fv, dyn.fc, dyn.eps, dyn.g, cfg.dt])
+    plant = clib.PlantParams.of(m2=dyn.m2, I1=dyn.I1, I2=dyn.I2, l1=dyn.l1, fv=dyn.fv,
+                                fc=dyn.fc, eps=dyn.eps, g=dyn.g, dt=cfg.dt,
+                                effort_limit=cfg.effort_limit, substeps=int(cfg.substeps))
     kin = make_kinematics(sc.controller['robot'])
     if kin.l1 != dyn.l1:
         raise NotImplementedError(f'the compiled engine assumes the plant l1 ({dyn.l1}) of the '
@@ -138,17 +147,22 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
     ck, ck2 = layout.centres, layout.centres_sq
     kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count at all
     factored, fidx, fval, fcount = _factor(ck, kidx)
-    brake = saturation.brake_parameters(p.effort_limit, p.safety_mass, p.kc)
-    keep = saturation.keep_out_parameters(p.effort_limit, p.safety_mass, kin.l1)
-    spin = saturation.spin_speed(p.effort_limit)
-    cp = np.zeros((12, 12))
-    for r, v in enumerate((p.kc, p.kz, p.kw, p.gamma, p.sigma, p.sigma_p, p.delta,
-                           p.effort_limit, brake[2], brake[3])):
-        cp[r, :3] = v
-    cp[10, :9] = [brake[0], brake[1], keep[0], keep[1], keep[2], keep[3], spin,
-                  saturation.KEEP_OUT_ZONE, saturation.SPIN_GAIN]
-    cp[11, :] = layout.scale
     nodes = p.nn.nodes
+    net = clib.RbfLayout.of(nodes=nodes, centres=ck, centres_sq=ck2, kidx=kidx, nk=kidx.size,
+                            factored=int(factored), fidx=fidx, fcols=fidx.shape[1], fval=fval,
+                            fwidth=fval.shape[1], fcount=fcount)
+    b_decel, b_gain, b_zone, b_stiff = saturation.brake_parameters(p.effort_limit,
+                                                                   p.safety_mass, p.kc)
+    r_min, k_decel, k_gain, k_stiff = saturation.keep_out_parameters(p.effort_limit,
+                                                                     p.safety_mass, kin.l1)
+    params = clib.IblfParams.of(
+        kc=p.kc, kz=p.kz, kw=p.kw, gamma=p.gamma, sigma=p.sigma, sigma_p=p.sigma_p,
+        delta=p.delta, effort_limit=p.effort_limit, brake_zone=b_zone,
+        brake_stiffness=b_stiff, brake_decel=b_decel, brake_gain=b_gain, keep_r_min=r_min,
+        keep_decel=k_decel, keep_gain=k_gain, keep_stiffness=k_stiff,
+        keep_zone=saturation.KEEP_OUT_ZONE, spin_speed=saturation.spin_speed(p.effort_limit),
+        spin_gain=saturation.SPIN_GAIN, max_adaptation_dt=p.max_adaptation_dt,
+        input_scale=layout.scale)
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
@@ -180,11 +194,10 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         W=np.full((n, 3, nodes), float(p.weight_initial)),
         p_hat=np.tile(p.p_hat_initial, (n, 1)), S_prev=np.zeros((n, nodes)),
         om_prev=np.zeros((n, 3)), dp_prev=np.zeros((n, 3)), active=np.zeros(n, dtype=np.bool_),
-        m3s=m3s, cp=cp, ck=ck, ck2=ck2, kidx=kidx, factored=factored, fidx=fidx, fval=fval,
-        fcount=fcount, pl=pl, lim_plant=np.ascontiguousarray(cfg.effort_limit, dtype=float),
-        substeps=int(cfg.substeps), refs=refs, d=d, t_on=t_on, t_off=t_off,
-        dist_start=float(dist_start), late_from=sc.duration - 4.0,
-        max_dt=float(p.max_adaptation_dt), sums=np.zeros((2, n, 3)),
+        m3s=m3s, params=params, plant=plant, net=net, ck=ck, ck2=ck2, kidx=kidx,
+        factored=factored, fidx=fidx, fval=fval, fcount=fcount, refs=refs, d=d, t_on=t_on,
+        t_off=t_off, dist_start=float(dist_start), late_from=sc.duration - 4.0,
+        sums=np.zeros((2, n, 3)),
         peaks=np.zeros((6, n, 3)), counts=np.zeros((2, n), dtype=np.int64),
         rec=np.empty((12, kk, n, 3)), rec_flags=np.zeros((2, kk, n), dtype=np.bool_),
         track_out=np.zeros((2, steps + 1, 3)), status=np.zeros(n, dtype=np.int64))

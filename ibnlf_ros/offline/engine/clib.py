@@ -22,6 +22,13 @@ The compiler is ``$IBNLF_CC``, else ``$CC``, else ``cc`` or ``gcc``, with ``-O2 
 -ffp-contract=off`` (IEEE arithmetic as numpy's: no -ffast-math, no fused multiply-adds, so
 the results match the numpy path to 1e-9). Without one the engine raises
 ``CompilerNotFoundError`` naming what it looked for.
+
+The constants of a run go to the kernels as three named records, ``ctypes.Structure``s
+mirroring the C structs of the same names in ``engine.c`` field for field: ``IblfParams``
+(the controller), ``PlantParams`` (the simulated arm) and ``RbfLayout`` (the network's
+centres). ``batch.prepare`` fills them by name (``Record.of``). The library exports the
+compiler's ``sizeof`` and ``offsetof`` of every field; ``library()`` checks the Structures
+against them on load (``layout_mismatches``) and refuses a library that disagrees.
 """
 
 from __future__ import annotations
@@ -33,8 +40,10 @@ import shutil
 import sys
 from pathlib import Path
 
-__all__ = ['CompilerNotFoundError', 'CompileError', 'library', 'library_path', 'available',
-           'block', 'build_packaged', 'loaded_from', 'FLAGS', 'SOURCE', 'PACKAGED']
+__all__ = ['CompilerNotFoundError', 'CompileError', 'LayoutError', 'library', 'library_path',
+           'available', 'block', 'build_packaged', 'loaded_from', 'FLAGS', 'SOURCE',
+           'PACKAGED', 'IblfParams', 'PlantParams', 'RbfLayout', 'RECORDS', 'c_layout',
+           'layout_mismatches']
 
 SOURCE = Path(__file__).with_name('engine.c')
 PACKAGED = Path(__file__).with_name('libibnlf_engine.so')     # built with the package
@@ -48,6 +57,81 @@ class CompilerNotFoundError(RuntimeError):
 
 class CompileError(RuntimeError):
     """The C compiler failed on engine.c."""
+
+
+class LayoutError(RuntimeError):
+    """A ctypes record disagrees with the C struct it mirrors."""
+
+
+_I64 = ctypes.c_int64
+_D = ctypes.c_double
+_P = ctypes.c_void_p
+
+
+class Record(ctypes.Structure):
+    """A record the kernels read (a C struct of engine.c); ``of`` fills it by field name."""
+
+    _fields_ = []
+
+    @classmethod
+    def of(cls, **values) -> Record:
+        """The record with every field given by name: a per-axis field takes a scalar or a
+        sequence of its length, a pointer field a C-contiguous array (kept alive by the
+        record). Raises TypeError when a field is missing or a name is not a field."""
+        names = [name for name, _ in cls._fields_]
+        missing = [k for k in names if k not in values]
+        extra = sorted(set(values) - set(names))
+        if missing or extra:
+            raise TypeError(f'{cls.__name__}: expected the fields {names}; missing {missing}, '
+                            f'not fields {extra}')
+        r = cls()
+        keep = []
+        for name, kind in cls._fields_:
+            v = values[name]
+            if issubclass(kind, ctypes.Array):
+                import numpy as np
+                seq = np.broadcast_to(np.asarray(v, dtype=float), (kind._length_,))
+                getattr(r, name)[:] = [float(x) for x in seq]
+            elif kind is _P:
+                setattr(r, name, _ptr(v))
+                keep.append(v)
+            elif kind is _I64:
+                setattr(r, name, int(v))
+            else:
+                setattr(r, name, float(v))
+        r._keep = keep                 # the arrays the pointers point into
+        return r
+
+
+class IblfParams(Record):
+    """The controller: engine.c's IblfParams (see there for the units)."""
+
+    _fields_ = [('kc', _D * 3), ('kz', _D * 3), ('kw', _D * 3), ('gamma', _D * 3),
+                ('sigma', _D * 3), ('sigma_p', _D * 3), ('delta', _D * 3),
+                ('effort_limit', _D * 3), ('brake_zone', _D * 3),
+                ('brake_stiffness', _D * 3), ('brake_decel', _D), ('brake_gain', _D),
+                ('keep_r_min', _D), ('keep_decel', _D), ('keep_gain', _D),
+                ('keep_stiffness', _D), ('keep_zone', _D), ('spin_speed', _D),
+                ('spin_gain', _D), ('max_adaptation_dt', _D), ('input_scale', _D * 12)]
+
+
+class PlantParams(Record):
+    """The simulated arm: engine.c's PlantParams."""
+
+    _fields_ = [('m2', _D), ('I1', _D), ('I2', _D), ('l1', _D), ('fv', _D), ('fc', _D),
+                ('eps', _D), ('g', _D), ('dt', _D), ('effort_limit', _D * 3),
+                ('substeps', _I64)]
+
+
+class RbfLayout(Record):
+    """The network's centres and their factored form: engine.c's RbfLayout."""
+
+    _fields_ = [('nodes', _I64), ('centres', _P), ('centres_sq', _P), ('kidx', _P),
+                ('nk', _I64), ('factored', _I64), ('fidx', _P), ('fcols', _I64),
+                ('fval', _P), ('fwidth', _I64), ('fcount', _P)]
+
+
+RECORDS = (IblfParams, PlantParams, RbfLayout)   # engine.c's record numbers 0, 1, 2
 
 
 def compiler() -> str:
@@ -165,11 +249,6 @@ def build(source: bytes, target: Path) -> Path:
 
 
 _LIB = None
-_I64 = ctypes.c_int64
-_D = ctypes.c_double
-_P = ctypes.c_void_p
-
-
 _FROM = None
 
 
@@ -200,13 +279,65 @@ def library() -> ctypes.CDLL:
             except OSError:                    # not loadable here (a home shared by other
                 build(source, path)            # machines): build it again, once
                 lib = ctypes.CDLL(str(path))
-        f = lib.ibnlf_block
-        f.restype = ctypes.c_int
-        f.argtypes = ([_I64] * 5 + [_P] * 11 + [_I64] + [_P] * 3 + [_I64] * 2 + [_P]
-                      + [_I64] + [_P] + [_I64] + [_P] * 3 + [_I64] + [_P] * 6 + [_D] * 3
-                      + [_P] * 5 + [_I64] * 3 + [_P] * 2 + [_I64] * 2)
+        _declare(lib)
+        bad = [m for cls in RECORDS for m in layout_mismatches(cls, lib)]
+        if bad:
+            raise LayoutError(f'the C engine {path} does not lay out its records as clib.py '
+                              f'does (expected every size and offset to agree): '
+                              + '; '.join(bad))
         _LIB, _FROM = lib, path
     return _LIB
+
+
+def _declare(lib) -> None:
+    f = lib.ibnlf_block
+    f.restype = ctypes.c_int
+    f.argtypes = ([_I64] * 5 + [_P] * 10 + [ctypes.POINTER(IblfParams),
+                                            ctypes.POINTER(RbfLayout),
+                                            ctypes.POINTER(PlantParams)]
+                  + [_P] * 6 + [_D] * 2 + [_P] * 5 + [_I64] * 3 + [_P] * 2 + [_I64] * 2)
+    lib.ibnlf_record_size.restype = ctypes.c_size_t
+    lib.ibnlf_record_size.argtypes = [_I64]
+    lib.ibnlf_record_field.restype = ctypes.c_char_p
+    lib.ibnlf_record_field.argtypes = [_I64, _I64, ctypes.POINTER(ctypes.c_size_t),
+                                       ctypes.POINTER(ctypes.c_size_t)]
+
+
+def c_layout(record: int, lib=None) -> tuple[int, list[tuple[str, int, int]]]:
+    """What the compiler made of record ``record`` (an index of ``RECORDS``): its sizeof and
+    (name, offsetof, sizeof) of each field, in declaration order."""
+    if lib is None:
+        lib = library()
+    size = int(lib.ibnlf_record_size(record))
+    fields = []
+    off, sz = ctypes.c_size_t(), ctypes.c_size_t()
+    while True:
+        name = lib.ibnlf_record_field(record, len(fields), ctypes.byref(off), ctypes.byref(sz))
+        if name is None:
+            return size, fields
+        fields.append((name.decode(), off.value, sz.value))
+
+
+def layout_mismatches(cls, lib=None, record: int | None = None) -> list[str]:
+    """How the ctypes record ``cls`` differs from its C struct (record ``RECORDS.index(cls)``
+    unless given): sizes, field names in order, offsets and field sizes. Empty when they
+    agree."""
+    if record is None:
+        record = RECORDS.index(cls)
+    size, fields = c_layout(record, lib)
+    ours = [(name, getattr(cls, name).offset, getattr(cls, name).size)
+            for name, _ in cls._fields_]
+    bad = []
+    if ctypes.sizeof(cls) != size:
+        bad.append(f'{cls.__name__}: sizeof {ctypes.sizeof(cls)} in ctypes, {size} in C')
+    if [f[0] for f in ours] != [f[0] for f in fields]:
+        bad.append(f'{cls.__name__}: fields {[f[0] for f in ours]} in ctypes, '
+                   f'{[f[0] for f in fields]} in C')
+    for a, b in zip(ours, fields):
+        if a[0] == b[0] and a != b:
+            bad.append(f'{cls.__name__}.{a[0]}: offset {a[1]} size {a[2]} in ctypes, offset '
+                       f'{b[1]} size {b[2]} in C')
+    return bad
 
 
 def available() -> bool:
@@ -240,11 +371,9 @@ def block(st, k0: int, nb: int, nq, nv) -> None:
     track = -1 if st.track is None else int(st.track)
     common = (_ptr(st.q), _ptr(st.dq), _ptr(st.tau), _ptr(st.W), _ptr(st.p_hat),
               _ptr(st.S_prev), _ptr(st.om_prev), _ptr(st.dp_prev), _ptr(st.active),
-              _ptr(st.m3s), _ptr(st.cp), st.nodes, _ptr(st.ck), _ptr(st.ck2), _ptr(st.kidx),
-              st.kidx.size, int(st.factored), _ptr(st.fidx), st.fidx.shape[1], _ptr(st.fval),
-              st.fval.shape[1], _ptr(st.fcount), _ptr(st.pl), _ptr(st.lim_plant),
-              st.substeps, _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d), _ptr(st.t_on),
-              _ptr(st.t_off), st.dist_start, st.late_from, st.max_dt, _ptr(st.sums),
+              _ptr(st.m3s), ctypes.byref(st.params), ctypes.byref(st.net),
+              ctypes.byref(st.plant), _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d),
+              _ptr(st.t_on), _ptr(st.t_off), st.dist_start, st.late_from, _ptr(st.sums),
               _ptr(st.peaks), _ptr(st.counts), _ptr(st.rec), _ptr(st.rec_flags),
               st.rec.shape[1], int(st.record), track, _ptr(st.track_out), _ptr(st.status))
     threads = min(os.cpu_count() or 1, n // 8) if n >= 16 else 1

@@ -12,15 +12,130 @@
  * Compiled by clib.py (beside this file) with the C compiler (-O2, no -ffast-math: IEEE
  * semantics as numpy's) and called through ctypes. Arrays are C-contiguous doubles, int64
  * and bools as one byte (numpy's bool_), in the shapes batch.prepare gives them.
+ *
+ * The constants of a run come as three named records, each mirrored field for field by a
+ * ctypes.Structure of the same name in clib.py and filled by name in batch.prepare:
+ *   IblfParams  the controller's gains, limits and safety-filter constants
+ *   PlantParams the simulated arm's model, its effort clip and its integrator
+ *   RbfLayout   the network's centres and their factored form
+ * ibnlf_record_size / ibnlf_record_field export the compiler's layout of each (sizeof and
+ * offsetof of every field) so that clib checks its Structures against it on load, and
+ * test/test_c_engine.py asserts they agree: a field added on one side only cannot go unseen.
  */
 
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 typedef int64_t i64;
 typedef unsigned char u8;
+
+/* The controller (IblfController's ControllerParams and the constants of saturation). Per
+ * axis [3] are task-space axes x, y, z; per joint [3] the joints 1..3. */
+typedef struct {
+    double kc[3];               /* constraint half-widths [m]: |x_i| < kc_i (per axis) */
+    double kz[3];               /* kappa_z (13) */
+    double kw[3];               /* diagonal of K_omega (17) */
+    double gamma[3];            /* Gamma_i (22) */
+    double sigma[3];            /* sigma_i leakage (22) */
+    double sigma_p[3];          /* sigma_p,i leakage (23) */
+    double delta[3];            /* tanh widths (20) */
+    double effort_limit[3];     /* the controller's limit per joint [N m, N m, N] */
+    double brake_zone[3];       /* saturation.brake_parameters: zone [m] (per axis) */
+    double brake_stiffness[3];  /*   and wall stiffness [N/m] (per axis) */
+    double brake_decel;         /*   decel [m/s^2] */
+    double brake_gain;          /*   gain [N s/m] */
+    double keep_r_min;          /* saturation.keep_out_parameters: r_min [m] */
+    double keep_decel;          /*   decel [m/s^2] */
+    double keep_gain;           /*   gain [N s/m] */
+    double keep_stiffness;      /*   stiffness [N/m] */
+    double keep_zone;           /* saturation.KEEP_OUT_ZONE [m] */
+    double spin_speed;          /* saturation.spin_speed [rad/s] */
+    double spin_gain;           /* saturation.SPIN_GAIN [N m s/rad] */
+    double max_adaptation_dt;   /* the adaptation step is min(dt, this) [s] */
+    double input_scale[12];     /* RBFNetwork.layout().scale: Z is scaled by it */
+} IblfParams;
+
+/* The plant (sim_plant: RRPDynamics without the per-robot m3, and PlantConfig) */
+typedef struct {
+    double m2, I1, I2, l1, fv, fc, eps, g;  /* RRPDynamics */
+    double dt;                  /* the plant's sample period [s]: arm.t = k dt */
+    double effort_limit[3];     /* the plant clips the applied effort to this */
+    i64 substeps;               /* RK4 substeps per sample */
+} PlantParams;
+
+/* The network's constant layout (RBFNetwork.layout(), and its factored form:
+ * ibnlf_ros.offline.engine.batch._factor) */
+typedef struct {
+    i64 nodes;
+    const double *centres;      /* (nodes, 12) the scaled centres */
+    const double *centres_sq;   /* (nodes,) their squared norms */
+    const i64 *kidx;            /* (nk,) the inputs that count (input_scale != 0) */
+    i64 nk;
+    i64 factored;               /* 1: the product over distinct centre values per input */
+    const i64 *fidx;            /* (nodes, fcols) node j's value index per input */
+    i64 fcols;
+    const double *fval;         /* (frows, fwidth) the distinct values per input */
+    i64 fwidth;
+    const i64 *fcount;          /* (nk,) how many distinct values each input has */
+} RbfLayout;
+
+/* The layout the compiler gave the records, for clib's check: record 0 IblfParams, 1
+ * PlantParams, 2 RbfLayout. ibnlf_record_size is its sizeof (0 for no such record);
+ * ibnlf_record_field names field k and gives its offsetof and sizeof, NULL past the last. */
+typedef struct {
+    const char *name;
+    size_t offset, size;
+} FieldInfo;
+
+#define FIELD(T, f) {#f, offsetof(T, f), sizeof(((T *)0)->f)}
+static const FieldInfo PARAMS_FIELDS[] = {
+    FIELD(IblfParams, kc), FIELD(IblfParams, kz), FIELD(IblfParams, kw),
+    FIELD(IblfParams, gamma), FIELD(IblfParams, sigma), FIELD(IblfParams, sigma_p),
+    FIELD(IblfParams, delta), FIELD(IblfParams, effort_limit), FIELD(IblfParams, brake_zone),
+    FIELD(IblfParams, brake_stiffness), FIELD(IblfParams, brake_decel),
+    FIELD(IblfParams, brake_gain), FIELD(IblfParams, keep_r_min), FIELD(IblfParams, keep_decel),
+    FIELD(IblfParams, keep_gain), FIELD(IblfParams, keep_stiffness),
+    FIELD(IblfParams, keep_zone), FIELD(IblfParams, spin_speed), FIELD(IblfParams, spin_gain),
+    FIELD(IblfParams, max_adaptation_dt), FIELD(IblfParams, input_scale), {NULL, 0, 0}};
+static const FieldInfo PLANT_FIELDS[] = {
+    FIELD(PlantParams, m2), FIELD(PlantParams, I1), FIELD(PlantParams, I2),
+    FIELD(PlantParams, l1), FIELD(PlantParams, fv), FIELD(PlantParams, fc),
+    FIELD(PlantParams, eps), FIELD(PlantParams, g), FIELD(PlantParams, dt),
+    FIELD(PlantParams, effort_limit), FIELD(PlantParams, substeps), {NULL, 0, 0}};
+static const FieldInfo LAYOUT_FIELDS[] = {
+    FIELD(RbfLayout, nodes), FIELD(RbfLayout, centres), FIELD(RbfLayout, centres_sq),
+    FIELD(RbfLayout, kidx), FIELD(RbfLayout, nk), FIELD(RbfLayout, factored),
+    FIELD(RbfLayout, fidx), FIELD(RbfLayout, fcols), FIELD(RbfLayout, fval),
+    FIELD(RbfLayout, fwidth), FIELD(RbfLayout, fcount), {NULL, 0, 0}};
+#undef FIELD
+
+static const FieldInfo *const RECORD_FIELDS[] = {PARAMS_FIELDS, PLANT_FIELDS, LAYOUT_FIELDS};
+static const size_t RECORD_SIZES[] = {sizeof(IblfParams), sizeof(PlantParams),
+                                      sizeof(RbfLayout)};
+#define N_RECORDS ((i64)(sizeof(RECORD_SIZES) / sizeof(RECORD_SIZES[0])))
+
+size_t ibnlf_record_size(i64 record)
+{
+    return record >= 0 && record < N_RECORDS ? RECORD_SIZES[record] : 0;
+}
+
+const char *ibnlf_record_field(i64 record, i64 k, size_t *offset, size_t *size)
+{
+    if (record < 0 || record >= N_RECORDS || k < 0)
+        return NULL;
+    const FieldInfo *f = RECORD_FIELDS[record];
+    for (i64 j = 0; j < k; j++)
+        if (f[j].name == NULL)
+            return NULL;
+    if (f[k].name == NULL)
+        return NULL;
+    *offset = f[k].offset;
+    *size = f[k].size;
+    return f[k].name;
+}
 
 /* Python's max/min of two floats (max(a, b) is b only when b > a) */
 static inline double pmax(double a, double b) { return b > a ? b : a; }
@@ -93,10 +208,12 @@ static void fk_jac(const double *q, double l1, double *x, double J[3][3])
 
 /* RRPDynamics._accel: qdd from M qdd = tau - C qd - G - F (LDL^T, M23 = 0) */
 static void accel(double q1, double q2, double q3, double d1, double d2, double d3,
-                  double t1, double t2, double t3, double m3, double m2, double I1, double I2,
-                  double l1, double fv, double fc, double eps, double g, double *out)
+                  double t1, double t2, double t3, double m3, const PlantParams *pl,
+                  double *out)
 {
     (void)q1;
+    const double m2 = pl->m2, I1 = pl->I1, I2 = pl->I2, l1 = pl->l1, fv = pl->fv,
+                 fc = pl->fc, eps = pl->eps, g = pl->g;
     double s = sin(q2), c = cos(q2);
     double m11 = m3 * q3 * q3 * s * s + (m2 + m3) * l1 * l1 + I1;
     double m12 = m3 * q3 * l1 * c;
@@ -128,12 +245,11 @@ static void accel(double q1, double q2, double q3, double d1, double d2, double 
     out[2] = a3;
 }
 
-/* integrator.rk4_hold for one arm, in place; pl = (m2, I1, I2, l1, fv, fc, eps, g, dt) */
-static void rk4(double *q, double *dq, const double *tau, double dt, i64 substeps, double m3,
-                const double *pl)
+/* integrator.rk4_hold for one arm over dt in pl->substeps steps, in place */
+static void rk4(double *q, double *dq, const double *tau, double dt, double m3,
+                const PlantParams *pl)
 {
-    double m2 = pl[0], I1 = pl[1], I2 = pl[2], l1 = pl[3], fv = pl[4], fc = pl[5],
-           eps = pl[6], g = pl[7];
+    const i64 substeps = pl->substeps;
     double h = dt / (double)substeps;
     double t1 = tau[0], t2 = tau[1], t3 = tau[2];
     double s[6], k[4][6], y[6], a[3];
@@ -153,8 +269,7 @@ static void rk4(double *q, double *dq, const double *tau, double dt, i64 substep
                 for (int i = 0; i < 6; i++)
                     y[i] = s[i] + h * k[2][i];
             }
-            accel(y[0], y[1], y[2], y[3], y[4], y[5], t1, t2, t3, m3, m2, I1, I2, l1, fv, fc,
-                  eps, g, a);
+            accel(y[0], y[1], y[2], y[3], y[4], y[5], t1, t2, t3, m3, pl, a);
             k[stage][0] = y[3];
             k[stage][1] = y[4];
             k[stage][2] = y[5];
@@ -171,40 +286,22 @@ static void rk4(double *q, double *dq, const double *tau, double dt, i64 substep
     }
 }
 
-/* The network's constant layout (RBFNetwork, and its factored form: ibnlf_ros.offline.engine.batch._factor) */
-typedef struct {
-    i64 nodes;
-    const double *ck;       /* (nodes, 12) */
-    const double *ck2;      /* (nodes,) */
-    const i64 *kidx;        /* (nk,) the inputs that count */
-    i64 nk;
-    int factored;
-    const i64 *fidx;        /* (nodes, fcols) */
-    i64 fcols;
-    const double *fval;     /* (frows, fwidth) */
-    i64 fwidth;
-    const i64 *fcount;      /* (nk,) */
-    const u8 *same;         /* (nodes,) same[j]: node j's centre indices are node j-1's */
-} Net;
-
 /* The per-robot outputs of one step (xo, zo, omo, txo, mo, so of _block, and wn) */
 typedef struct {
     double x[3], z[3], om[3], tx[3], margin[3], shortfall[3], wn[3];
 } StepOut;
 
-/* IblfController.step for robot i (batch semantics). flags: saturated, violation, limited
- * (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the numpy path).
- * cp rows: kc, kz, kw, gamma, sigma, sigma_p, delta, limit, brake zone, brake stiffness;
- * cp[10] = (decel, gain, r_min, decel_r, gain_r, stiff_r, spin, zone_r, spin gain). */
+/* IblfController.step for robot i (batch semantics) with the controller P, the network net
+ * (same[j]: node j's centre indices are node j-1's) and the arm's l1. flags: saturated,
+ * violation, limited (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the
+ * numpy path). */
 static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                  const double *dxd, const double *ddxd, double h, double *Wi, double *p_hat,
-                 double *S, double *om_prev, double *dp_prev, u8 *active, const double *cp,
-                 const Net *net, double l1, double *tau, StepOut *o, double *E, int *flags)
+                 double *S, double *om_prev, double *dp_prev, u8 *active, const IblfParams *P,
+                 const RbfLayout *net, const u8 *same, double l1, double *tau, StepOut *o,
+                 double *E, int *flags)
 {
-    const double *kc = cp + 0 * 12, *kz = cp + 1 * 12, *kw = cp + 2 * 12, *gam = cp + 3 * 12;
-    const double *sig = cp + 4 * 12, *sigp = cp + 5 * 12, *dlt = cp + 6 * 12;
-    const double *lim = cp + 7 * 12, *zone = cp + 8 * 12, *stiff = cp + 9 * 12;
-    const double *c10 = cp + 10 * 12, *kin = cp + 11 * 12;
+    const double *kc = P->kc, *lim = P->effort_limit;
     const i64 nodes = net->nodes;
     double *ph = p_hat + 3 * i, *omp = om_prev + 3 * i, *dpp = dp_prev + 3 * i;
     double *wn = o->wn;
@@ -216,8 +313,8 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     double fw[3] = {1.0, 1.0, 1.0}, ho[3] = {0.0, 0.0, 0.0};
     if (upd) {
         for (int a = 0; a < 3; a++) {
-            double hg = h * gam[a];
-            fw[a] = 1.0 - hg * sig[a];
+            double hg = h * P->gamma[a];
+            fw[a] = 1.0 - hg * P->sigma[a];
             ho[a] = hg * omp[a];
             ph[a] = pmax(ph[a] + h * dpp[a], 0.0);
         }
@@ -234,7 +331,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     double alpha[3], dal[3], phi[3], om[3];
     for (int a = 0; a < 3; a++) {
         double xs = o->margin[a] <= 0.0 ? 0.0 : x[a];
-        axis_terms(xs, dx[a], xd[a], dxd[a], ddxd[a], kc[a], kz[a], &alpha[a], &dal[a],
+        axis_terms(xs, dx[a], xd[a], dxd[a], ddxd[a], kc[a], P->kz[a], &alpha[a], &dal[a],
                    &phi[a]);
         o->z[a] = x[a] - xd[a];
         om[a] = dx[a] - alpha[a];
@@ -249,7 +346,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     }
     double zz = 0.0;
     for (int m = 0; m < 12; m++) {
-        zk[m] = Z[m] * kin[m];
+        zk[m] = Z[m] * P->input_scale[m];
         zz += zk[m] * zk[m];
     }
     if (net->factored) {
@@ -284,7 +381,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
         if (net->factored) {
             /* a node whose centre repeats the previous node's has its product, bit for bit
                (the literal layout: one product for all nodes) */
-            if (j == 0 || !net->same[j]) {
+            if (j == 0 || !same[j]) {
                 const i64 *fj = net->fidx + j * net->fcols;
                 sj = 1.0;
                 for (i64 mm = 0; mm < net->nk; mm++)
@@ -292,12 +389,12 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
             }
         } else {
             double dot = 0.0;
-            const double *ckj = net->ck + j * 12;
+            const double *ckj = net->centres + j * 12;
             for (i64 mm = 0; mm < net->nk; mm++) {
                 i64 m = net->kidx[mm];
                 dot += zk[m] * ckj[m];
             }
-            double d2 = zz - 2.0 * dot + net->ck2[j];
+            double d2 = zz - 2.0 * dot + net->centres_sq[j];
             sj = exp(-pmax(d2, 0.0));
         }
         S[j] = sj;
@@ -312,8 +409,8 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     double *tx = o->tx;
     double tw[3];
     for (int a = 0; a < 3; a++) {
-        tw[a] = tanh(om[a] / dlt[a]);
-        tx[a] = -kw[a] * om[a] - phi[a] + ws[a] - ph[a] * tw[a];
+        tw[a] = tanh(om[a] / P->delta[a]);
+        tx[a] = -P->kw[a] * om[a] - phi[a] + ws[a] - ph[a] * tw[a];
     }
     double raw[3];
     int over = 0;
@@ -324,7 +421,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     }
     int limited = over;                 /* the nominal command exceeds a limit */
     /* the safety filter: brake, keep-out wall, spin brake */
-    double decel = c10[0], gain = c10[1];
+    double decel = P->brake_decel, gain = P->brake_gain;
     double brake[3], boxb[3];
     int braking = 0;
     for (int a = 0; a < 3; a++) {
@@ -332,24 +429,24 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
         double v = s_ * dx[a];
         double hh = kc[a] - fabs(x[a]);
         double push = gain * pmax(v - sqrt(2.0 * decel * pmax(hh, 0.0)), 0.0);
-        push = push + stiff[a] * pmax(zone[a] - hh, 0.0);
+        push = push + P->brake_stiffness[a] * pmax(P->brake_zone[a] - hh, 0.0);
         brake[a] = -s_ * push;
         boxb[a] = brake[a];
     }
     double r = sqrt(x[1] * x[1] + x[2] * x[2]);
     double sr = r > 0.0 ? r : 1.0;
     double n1 = x[1] / sr, n2 = x[2] / sr;
-    double hr = r - c10[2];
+    double hr = r - P->keep_r_min;
     double vr = -(n1 * dx[1] + n2 * dx[2]);
-    double pr = (c10[4] * pmax(vr - sqrt(2.0 * c10[3] * pmax(hr, 0.0)), 0.0)
-                 + c10[5] * pmax(c10[7] - hr, 0.0));
+    double pr = (P->keep_gain * pmax(vr - sqrt(2.0 * P->keep_decel * pmax(hr, 0.0)), 0.0)
+                 + P->keep_stiffness * pmax(P->keep_zone - hr, 0.0));
     brake[1] = brake[1] + n1 * pr;
     brake[2] = brake[2] + n2 * pr;
     double spin[3];
     for (int j = 0; j < 3; j++) {
         if (j < 2) {
-            double ex_ = pmax(fabs(dqm[j]) - c10[6], 0.0);
-            spin[j] = -sgn(dqm[j]) * c10[8] * ex_;
+            double ex_ = pmax(fabs(dqm[j]) - P->spin_speed, 0.0);
+            spin[j] = -sgn(dqm[j]) * P->spin_gain * ex_;
         } else {
             spin[j] = 0.0;
         }
@@ -421,7 +518,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     active[i] = !(over || viol);
     for (int a = 0; a < 3; a++) {
         omp[a] = om[a];
-        dpp[a] = om[a] * tw[a] - sigp[a] * ph[a];
+        dpp[a] = om[a] * tw[a] - P->sigma_p[a] * ph[a];
         o->x[a] = x[a];
         o->om[a] = om[a];
     }
@@ -431,28 +528,27 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
 }
 
 /* _block: samples k0 .. k0 + nsteps - 1 for every robot; status[i] = k + 1 where robot i
- * diverged. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3); W (n, 3, nodes); S_prev
- * (n, nodes); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n, 3); sums (2, n, 3); peaks
- * (6, n, 3); counts (2, n); rec (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out
- * (2, steps + 1, 3). Runs robots i0 .. i1 - 1; returns -1 when out of memory. */
+ * diverged. The controller P, the network net and the plant pl are the records above; m3s
+ * (n,) is each robot's payload mass m3. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3);
+ * W (n, 3, nodes); S_prev (n, nodes); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
+ * 3); dist (n, 3), t_on, t_off (n,); sums (2, n, 3); peaks (6, n, 3); counts (2, n); rec
+ * (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out (2, steps + 1, 3). Runs robots
+ * i0 .. i1 - 1; returns -1 when out of memory. */
 int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, double *dq,
                 double *tau, double *W, double *p_hat, double *S_prev, double *om_prev,
-                double *dp_prev, u8 *active, const double *m3s, const double *cp,
-                i64 nodes, const double *ck, const double *ck2, const i64 *kidx, i64 nk,
-                i64 factored, const i64 *fidx, i64 fcols, const double *fval, i64 fwidth,
-                const i64 *fcount, const double *pl, const double *lim_plant,
-                i64 substeps, const double *refs, const double *noise_q,
-                const double *noise_v, const double *dist, const double *t_on,
-                const double *t_off, double dist_start, double late_from, double max_dt,
+                double *dp_prev, u8 *active, const double *m3s, const IblfParams *P,
+                const RbfLayout *net, const PlantParams *pl, const double *refs,
+                const double *noise_q, const double *noise_v, const double *dist,
+                const double *t_on, const double *t_off, double dist_start, double late_from,
                 double *sums, double *peaks, i64 *counts, double *rec, u8 *rec_flags,
                 i64 rec_k, i64 record, i64 track, double *track_out, i64 *status, i64 i0,
                 i64 i1)
 {
-    Net net = {nodes, ck, ck2, kidx, nk, (int)factored, fidx, fcols, fval, fwidth, fcount,
-               NULL};
+    const i64 nodes = net->nodes, nk = net->nk, fcols = net->fcols, fwidth = net->fwidth;
+    const i64 *fidx = net->fidx;
     double dt = dt_ns * 1e-9;
-    double dtf = pl[8];                     /* the plant's dt: arm.t = k dt */
-    const double *kc = cp;
+    double dtf = pl->dt;                    /* the plant's dt: arm.t = k dt */
+    const double *kc = P->kc;
     /* the factored layer's exponentials, private to this call (callers run robot ranges
        i0 .. i1 - 1 in parallel threads) */
     i64 frows = nk > 0 ? nk : 1;
@@ -464,10 +560,9 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
         return -1;
     }
     for (i64 j = 0; j < nodes; j++)
-        same[j] = j > 0 && factored
+        same[j] = j > 0 && net->factored
                   && memcmp(fidx + j * fcols, fidx + (j - 1) * fcols,
                             sizeof(i64) * (size_t)fcols) == 0;
-    net.same = same;
     for (i64 i = i0; i < i1; i++) {
         if (status[i] != 0)
             continue;
@@ -484,13 +579,13 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
             }
             double h = 0.0;
             if (k > 0)
-                h = pmin(dt, max_dt);
+                h = pmin(dt, P->max_adaptation_dt);
             const double *rk = refs + k * 9;
             step(i, qm, dqm, rk, rk + 3, rk + 6, h, W + i * 3 * nodes, p_hat,
-                 S_prev + i * nodes, om_prev, dp_prev, active, cp, &net, pl[3], taui, &o, E,
-                 flags);
+                 S_prev + i * nodes, om_prev, dp_prev, active, P, net, same, pl->l1, taui, &o,
+                 E, flags);
             /* summary: the true position at t_k */
-            fk_jac(qi, pl[3], xt, Jt);
+            fk_jac(qi, pl->l1, xt, Jt);
             int anyv = 0;
             double nz2 = 0.0, nt2 = 0.0;
             for (int a = 0; a < 3; a++) {
@@ -545,11 +640,11 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
             }
             if (k < steps) {
                 for (int a = 0; a < 3; a++) {
-                    ti[a] = pmin(pmax(taui[a], -lim_plant[a]), lim_plant[a]);
+                    ti[a] = pmin(pmax(taui[a], -pl->effort_limit[a]), pl->effort_limit[a]);
                     if ((double)k * dtf >= dist_start && t >= t_on[i] && t < t_off[i])
                         ti[a] = ti[a] + dist[i * 3 + a];
                 }
-                rk4(qi, dqi, ti, dt, substeps, m3s[i], pl);
+                rk4(qi, dqi, ti, dt, m3s[i], pl);
                 int bad = 0;
                 for (int a = 0; a < 3; a++)
                     if (!(fabs(qi[a]) <= 1e3 && fabs(dqi[a]) <= 1e4))
