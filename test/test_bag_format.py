@@ -365,33 +365,79 @@ def test_indexed_reader_refuses_a_chunk_that_fails_its_crc(tmp_path):
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2])
-def test_the_fast_chunk_builder_writes_the_bytes_mcaps_own_builder_writes(seed):
-    """BagWriter's chunk builder (one struct call a message) against mcap's: identical files,
-    with channels registered mid-chunk, out-of-order log times and flushes anywhere."""
-    import io
+def test_what_readers_read_is_what_was_written_with_a_chunk_closed_at_every_flush(
+        tmp_path, seed):
+    """BagWriter (mcap's public Writer) as a user sees it, through independent readers:
+    topics added mid-recording, log times out of order, payloads of any length and flushes
+    anywhere. Every message comes back with its topic, log and publish time, sequence and
+    bytes (mcap in file and log-time order, rosbags); every flush closes a chunk, each chunk
+    followed by its message indexes; and after each flush the file on disk, never closed,
+    holds exactly the messages flushed (what a SIGKILL would leave)."""
     import random
 
-    from mcap.writer import CompressionType, Writer
-
-    from ibnlf_ros.bag.writer import INDEXES, _ChunkBuilder, _fast_chunks
+    from ibnlf_ros.bag.writer import qos_yaml
     rng = random.Random(seed)
-    plan = [(rng.randrange(3), rng.randrange(10 ** 6), rng.randbytes(rng.randrange(80)),
-             rng.random() < 0.02) for _ in range(2000)]
-    outs = []
-    for fast in (False, True):
-        f = io.BytesIO()
-        w = Writer(f, chunk_size=4096, compression=CompressionType.NONE, index_types=INDEXES)
-        if fast:
-            assert isinstance(_fast_chunks(w)._Writer__chunk_builder, _ChunkBuilder)
-        w.start('ros2', 'test')
-        sid = w.register_schema('a/msg/B', 'ros2msg', b'float64 x')
-        ids = [w.register_channel('/a', 'cdr', sid, {'k': 'v'})]
-        for i, (c, log, data, flush) in enumerate(plan):
-            if i in (300, 900):
-                ids.append(w.register_channel(f'/c{i}', 'cdr', sid))
-            w.add_message(ids[c % len(ids)], log, data, log + 1, i)
-            if flush:
-                w.flush()
-        w.finish()
-        outs.append(f.getvalue())
-    assert outs[0] == outs[1]
+    bag = BagWriter(tmp_path / 'b').open()
+    types = [CMD, 'geometry_msgs/msg/Vector3Stamped']
+    names = []
+    sent, ends, pending = [], [], 0
+    for i in range(2000):
+        if i in (0, 300, 900):
+            name = f'/t{i}'
+            bag.add_topic(TopicInfo(name, types[i == 900], msgdef(types[i == 900]),
+                                    qos=qos_yaml([{'depth': i + 1}])))
+            names.append(name)
+        topic, log = rng.choice(names), rng.randrange(10 ** 6, 2 * 10 ** 6)
+        data, publish, seq = rng.randbytes(rng.randrange(80)), rng.choice([0, log - 7]), i + 1
+        bag.write(topic, data, log, publish, seq)
+        sent.append((topic, log, publish or log, seq, data))
+        pending += 1
+        if rng.random() < 0.02:
+            if rng.random() < 0.3:
+                bag.losses[topic] = bag.losses.get(topic, 0) + 1
+            bag.flush()
+            ends.append(len(sent))
+            pending = 0
+            if len(ends) % 5 == 1:             # the file as a kill would leave it
+                cut = tmp_path / f'cut{len(ends)}.mcap'
+                cut.write_bytes(bag.mcap_path.read_bytes())
+                want = {n: sum(1 for m in sent if m[0] == n) for n in names}
+                assert bag_counts(cut) == want == {n: t.flushed for n, t in bag.topics.items()}
+                assert bag_losses(cut) == bag.losses
+    bag.close()
+    if pending:
+        ends.append(len(sent))
+    assert bag.complete and bag.count == len(sent)
+    with open(bag.mcap_path, 'rb') as f:
+        r = make_reader(f)
+        got = [(c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+               for _, c, m in r.iter_messages(log_time_order=False)]
+        by_time = [(c.topic, m.log_time) for _, c, m in r.iter_messages(log_time_order=True)]
+        summary = r.get_summary()
+    assert got == sent                                          # file order: as written
+    assert [t for _, t in by_time] == sorted(m[1] for m in sent)
+    assert sorted(by_time) == sorted((m[0], m[1]) for m in sent)
+    assert [(c.topic, c.message_encoding, s.name, s.encoding, c.metadata)
+            for c, s in ((c, summary.schemas[c.schema_id]) for c in summary.channels.values())
+            ] == [(n, 'cdr', t.type, 'ros2msg', {'offered_qos_profiles': t.qos,
+                                                 'topic_type_hash': t.type_hash})
+                  for n, t in bag.topics.items()]
+    assert len(summary.schemas) == 2 and summary.statistics.message_count == len(sent)
+    assert len(summary.chunk_indexes) == len(ends)
+    with AnyReader([bag.path]) as ar:
+        ros = sorted((c.topic, t, bytes(d)) for c, t, d in ar.messages())
+    assert ros == sorted((m[0], m[1], m[4]) for m in sent)
+    # file layout: each flush closed a chunk, followed by the message indexes that count it
+    with open(bag.mcap_path, 'rb') as f:
+        records = list(StreamReader(f, emit_chunks=True).records)
+    kinds_ = [type(x).__name__ for x in records]
+    chunk_ends, total = [], 0
+    for k, x in enumerate(records):
+        if kinds_[k] == 'Chunk':
+            assert x.compression == '' and kinds_[k + 1] == 'MessageIndex'
+            chunk_ends.append(total)
+        elif kinds_[k] == 'MessageIndex':
+            total += len(x.records)
+            chunk_ends[-1] = total
+    assert chunk_ends == ends
+    assert kinds_.count('Schema') == 2 and kinds_.count('Channel') == 3   # once, in chunks

@@ -10,9 +10,11 @@ records, a message index per channel after each chunk, a ``rosbag2`` metadata re
 start and another (the final metadata) before the data end, then a summary with the schemas,
 channels, statistics, chunk indexes and metadata indexes, and summary offsets. Each message
 record carries the publisher's sequence number (rmw's ``publication_sequence_number``) in its
-``sequence`` field and the publisher's send time in ``publish_time``.
+``sequence`` field and the publisher's send time in ``publish_time``. Everything is written
+through mcap's public ``mcap.writer.Writer`` (its documented options only).
 
-Crash safety: ``flush()`` closes the open chunk and hands it to the kernel. The recorder
+Crash safety: ``flush()`` closes the open chunk (``Writer.flush()``: the chunk, its message
+indexes, then the stream flushed) and hands it to the kernel. The recorder
 calls it at least every ``flush_interval`` seconds of wall time, so a SIGKILL loses at most
 that much; ``recover_mcap`` rebuilds a finished, indexed file from a truncated one (no
 footer) with ``mcap``'s stream reader. ``metadata.yaml`` is written at the start and rewritten
@@ -26,15 +28,11 @@ from __future__ import annotations
 import errno
 import json
 import os
-import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
-from mcap._chunk_builder import ChunkBuilder
-from mcap.data_stream import RecordBuilder
-from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 __all__ = ['BagWriter', 'BagError', 'DiskFullError', 'LogClock', 'TopicInfo', 'qos_yaml',
@@ -47,74 +45,6 @@ CHUNK_SIZE = 768 * 1024                   # rosbag2's default MCAP chunk size
 FLUSH_INTERVAL = 0.05                     # the recorder closes a chunk at least this often [s]
 # what libmcap writes for rosbag2: no attachment index group (there are no attachments)
 INDEXES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.METADATA
-
-
-_MESSAGE = struct.Struct('<BQHIQQ')     # opcode, length, channel, sequence, log, publish
-
-
-class _ChunkBuilder(ChunkBuilder):
-    """mcap's ChunkBuilder writing each message record with one struct call into a
-    bytearray: the same bytes (tested against mcap's own builder), half the cost per message.
-    Installed into mcap 1.6's Writer by ``_fast_chunks``."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._buf = bytearray()
-
-    @property
-    def count(self) -> int:
-        return len(self._buf)
-
-    def end(self) -> bytes:
-        out = bytes(self._buf)
-        self._buf = bytearray()
-        return out
-
-    def _record(self, record) -> None:
-        rb = RecordBuilder()
-        record.write(rb)
-        self._buf += rb.end()
-
-    def add_channel(self, channel) -> None:
-        self._record(channel)
-
-    def add_schema(self, schema) -> None:
-        self._record(schema)
-
-    def add_message(self, message) -> None:
-        log = message.log_time
-        if self.num_messages == 0:
-            self.message_start_time = log
-        elif log < self.message_start_time:
-            self.message_start_time = log
-        if log > self.message_end_time:
-            self.message_end_time = log
-        cid = message.channel_id
-        index = self.message_indices.get(cid)
-        if index is None:
-            index = self.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
-        buf = self._buf
-        index.records.append((log, len(buf)))
-        data = message.data
-        buf += _MESSAGE.pack(0x05, 22 + len(data), cid, message.sequence, log,
-                             message.publish_time)
-        buf += data
-        self.num_messages += 1
-
-    def reset(self) -> None:
-        self.message_end_time = 0
-        self.message_indices.clear()
-        self.message_start_time = 0
-        self._buf = bytearray()
-        self.num_messages = 0
-
-
-def _fast_chunks(writer: Writer) -> Writer:
-    """Give a fresh mcap Writer the faster chunk builder (when this mcap has the attribute
-    it was written for; otherwise mcap's own builder stays)."""
-    if isinstance(getattr(writer, '_Writer__chunk_builder', None), ChunkBuilder):
-        writer._Writer__chunk_builder = _ChunkBuilder()
-    return writer
 
 
 class BagError(RuntimeError):
@@ -234,11 +164,11 @@ class BagWriter:
                            f'({exc.strerror})') from None
         try:
             self._file = open(self.mcap_path, 'wb')
-            self._writer = _fast_chunks(Writer(
+            self._writer = Writer(
                 self._file, chunk_size=self.chunk_size, compression=CompressionType.NONE,
                 index_types=INDEXES, repeat_channels=True, repeat_schemas=True,
                 use_chunking=True, use_statistics=True, use_summary_offsets=True,
-                enable_crcs=True, enable_data_crcs=False))
+                enable_crcs=True, enable_data_crcs=False)
             self._writer.start(profile='ros2', library='ibnlf_ros record (mcap-python)')
             # rosbag2 opens with the metadata as it stands (no messages yet), like libmcap
             self._writer.add_metadata('rosbag2', {
@@ -298,11 +228,11 @@ class BagWriter:
             raise self._failure(exc) from None
         info.count += 1
         self.count += 1
-        if self.start_ns is None:
+        start = self.start_ns              # comparisons, not min/max: this runs per message
+        if start is None or log_time_ns < start:
             self.start_ns = log_time_ns
-        else:
-            self.start_ns = min(self.start_ns, log_time_ns)
-        self.end_ns = max(self.end_ns, log_time_ns)
+        if log_time_ns > self.end_ns:
+            self.end_ns = log_time_ns
 
     def _flush_file(self) -> None:
         self._writer.flush()                 # closes the open chunk, writes its indexes
