@@ -45,6 +45,11 @@ def _nodes(context):
     bag = get('bag') or str(Path('results') / f'{scenario.stem}-{time.strftime("%Y%m%d-%H%M%S")}'
                             / 'bag')
     run = {'duration': float(get('duration'))} if get('duration') else {}
+    # Each node gets the scenario file by path (--params-file), then its overrides as a dict
+    # (launch_ros keys that one by the node's name). Not the package's defaults files before
+    # it: rclpy applies every /** value before every node-specific one, so config/plant.yaml's
+    # plant: duration would beat the scenario's /**: duration (the nodes declare the same
+    # defaults from their schemas anyway).
     plant = Node(package='ibnlf_ros', executable='plant', name='plant', output='screen',
                  parameters=[str(scenario), {**run, 'mode': 'lockstep',
                                              'wait_for_subscribers': 2, 'start_delay': 2.0}])
