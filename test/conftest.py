@@ -1,4 +1,11 @@
-"""Shared fixtures. DDS stays on loopback in every test (docs/ros-install.md)."""
+"""Shared fixtures. DDS stays on loopback in every test (docs/ros-install.md).
+
+The rooms: ``test/unit`` (no ROS, mirrors the package; ``pytest test/unit`` in under a
+minute), ``test/offline`` (closed-loop runs and studies, no ROS), ``test/ros`` (real rclpy
+nodes over DDS on localhost) and ``test/e2e`` (whole runs through the installed nodes and
+commands). Every test of ``test/unit`` and ``test/offline`` is marked ``numeric``: those are
+the tests ``.ci/run`` runs again under ``NPY_DISABLE_CPU_FEATURES`` (test/unit/test_cpu.py).
+"""
 
 import os
 import sys
@@ -75,3 +82,15 @@ def demo_bag(tmp_path_factory):
                        timeout=600, start_new_session=True)
     assert r.returncode == 0, r.stdout + r.stderr
     return tmp / 'run' / 'bag'
+
+
+NUMERIC_ROOMS = ('unit', 'offline')
+
+
+def pytest_collection_modifyitems(config, items):
+    """``numeric``: every test of test/unit and test/offline (floating-point results compared
+    with tolerances, not ROS)."""
+    for item in items:
+        rel = Path(str(item.path)).resolve().relative_to(ROOT / 'test')
+        if rel.parts and rel.parts[0] in NUMERIC_ROOMS:
+            item.add_marker(pytest.mark.numeric)

@@ -1,4 +1,4 @@
-"""What the compiled engines are held to against the numpy path (test_fast_engine,
+"""What the compiled engine is held to against the numpy path (test/unit/offline
 test_c_engine): every logged series to ``tol`` relative to its scale, the same violation and
 saturation flags sample by sample, and the same per-run summary."""
 

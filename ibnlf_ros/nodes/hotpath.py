@@ -18,7 +18,7 @@ node is destroyed, so nothing ever publishes on an invalid context. The exit sta
 
 rclpy internals: rclpy has no public API to wait on a chosen set of subscriptions or to take
 a message from one. Those two uses are here and nowhere else (``_wait_set``, ``_take``);
-``test_fastpath.py`` fails when rclpy changes them.
+``test/ros/test_hotpath.py`` fails when rclpy changes them.
 """
 
 from __future__ import annotations

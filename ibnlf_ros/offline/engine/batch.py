@@ -13,7 +13,7 @@ the network, each the ctypes mirror of the C struct of that name, filled by fiel
 the state into arrays; the noise drawn in numpy from the plant's generator, in blocks, in the
 order the numpy path draws it (``run``); and the log and summary of ``simulate_batch``
 (``finish``). The numpy path stays the readable reference;
-``test/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and ``tuned`` scenarios
+``test/unit/offline/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and ``tuned`` scenarios
 and on runs where the safety filter of ``saturation`` acts.
 
 What is compiled, each beside the reference it mirrors:

@@ -6,11 +6,11 @@ import math
 import os
 import signal
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
+from repo import ROOT
 from rosutil import Procs, plant_summary, spin_until
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -20,7 +20,6 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from ibnlf_ros.nodes.conversions import command_msg, stamp_ns, trajectory_to_msg
 
 pytestmark = pytest.mark.ros
-ROOT = Path(__file__).resolve().parents[1]
 PAPER = str(ROOT / 'config' / 'scenarios' / 'paper.yaml')
 WARN, ERROR = DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 

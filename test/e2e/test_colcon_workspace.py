@@ -8,12 +8,11 @@ import re
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import rosutil
+from repo import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 # keys checked in ros/rosdistro rosdep/{base,python}.yaml (August 2026), and ROS packages of
 # Jazzy; python3-mcap-pip, python3-mcap-ros2-support-pip and python3-mpmath do not exist
 ROSDEP_KEYS = {'python3-numpy', 'python3-yaml', 'python3-matplotlib', 'python3-rosbags-pip',

@@ -16,13 +16,14 @@ import pytest
 import yaml
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
+from repo import REFERENCE_BAGS, ROOT
 from rosutil import LIB, Procs, call_service, plant_summary, spin_until
 from std_msgs.msg import Float64MultiArray
 
 pytestmark = pytest.mark.ros
 # copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
-REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
-PAPER = str(Path(__file__).resolve().parents[1] / 'config' / 'scenarios' / 'paper.yaml')
+REFERENCE_BAGS = REFERENCE_BAGS
+PAPER = str(ROOT / 'config' / 'scenarios' / 'paper.yaml')
 
 
 def run_analyze(env, *args):

@@ -7,13 +7,13 @@ import os
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
 from mcap.reader import SeekingReader, make_reader
 from mcap.records import Message, SummaryOffset
 from mcap.stream_reader import StreamReader
+from repo import REFERENCE_BAGS, ROOT
 from rosbags.highlevel import AnyReader
 
 from ibnlf_ros.bag.losses import LossTracker
@@ -21,7 +21,7 @@ from ibnlf_ros.bag.msgdefs import msgdef
 from ibnlf_ros.bag.reader import bag_counts, bag_losses
 from ibnlf_ros.bag.writer import LOSSES_KEY, BagWriter, LogClock, TopicInfo, recover_mcap
 
-REF = Path(__file__).resolve().parent / 'data' / 'reference-bags'
+REF = REFERENCE_BAGS
 REF_DIR = REF / 'rosbag2-jazzy'
 REF_MCAP = REF_DIR / 'bag_with_topics_and_service_events.mcap'
 CMD = 'std_msgs/msg/Float64MultiArray'
@@ -300,7 +300,7 @@ bag.close()
 
 
 def test_a_full_disk_leaves_true_counts_and_no_temporary_file(tmp_path):
-    root = Path(__file__).resolve().parents[1]
+    root = ROOT
     r = subprocess.run([sys.executable, '-c', FULL, str(tmp_path / 'full')], cwd=root,
                        capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PYTHONPATH=str(root)))

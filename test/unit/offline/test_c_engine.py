@@ -348,7 +348,7 @@ def test_the_installed_package_carries_its_library_and_compiles_nothing(tmp_path
     simulate runs the C engine with no compiler and an empty cache."""
     from rosutil import LIB, require_install
     require_install()
-    site = next((LIB.parents[1]).glob('python3*/site-packages'))
+    site = next(LIB.parent.glob('python3*/site-packages'))
     lib = site / 'ibnlf_ros' / 'offline' / 'engine' / cengine.PACKAGED.name
     assert lib.is_file() and lib.with_suffix('.key').is_file()
     cache = tmp_path / 'cache'

@@ -8,12 +8,12 @@ import json
 import os
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
+from repo import REFERENCE_BAGS
 from rosutil import LIB, Procs, new_domain, require_install
 
-REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
+REFERENCE_BAGS = REFERENCE_BAGS
 # topics on which the live nodes of the second recording (the recorder, the player) publish
 # too: there the played messages must come in order, and everything else must be theirs
 SHARED = {'/rosout': 'name', '/parameter_events': 'node'}

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo import REFERENCE_BAGS, ROOT
 from rosutil import Procs, call_service, spin_until
 
 from ibnlf_ros.analysis.replay import (
@@ -25,9 +26,8 @@ from ibnlf_ros.analysis.replay import (
     parse_set,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 PAPER = str(ROOT / 'config' / 'scenarios' / 'paper.yaml')
-REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
+REFERENCE_BAGS = REFERENCE_BAGS
 KW_LIVE = [200.0, 20.0, 20.0]
 
 

@@ -4,11 +4,11 @@ with the offline simulation of the same scenario."""
 
 import json
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from repo import REFERENCE_BAGS
 from rosutil import LIB, Procs, new_domain, pid_alive, require_install
 
 from ibnlf_ros.analysis.analyze import load_run
@@ -18,7 +18,7 @@ from ibnlf_ros.scenario import load_scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
-REFERENCE_BAGS = Path(__file__).resolve().parent / 'data' / 'reference-bags'
+REFERENCE_BAGS = REFERENCE_BAGS
 NS = '/ibnlf_controller'
 
 

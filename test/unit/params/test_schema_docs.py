@@ -1,16 +1,14 @@
 """One schema per node, and everything derived from it stays in sync: the defaults files in
 config/, the README tables, and the ROS declarations."""
 
-from pathlib import Path
 
 import pytest
 import yaml
+from repo import ROOT
 
 from ibnlf_ros.params import schemas
 from ibnlf_ros.params.spec import ParamSpec, to_markdown, to_yaml, validate
 from ibnlf_ros.scenario import flatten
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize('node', list(schemas()))

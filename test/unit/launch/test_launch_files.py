@@ -26,10 +26,9 @@ from pathlib import Path
 
 import pytest
 import yaml
+from repo import ROOT
 
 from ibnlf_ros.params.controller import CONTROLLER_SCHEMA
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class _Rec:

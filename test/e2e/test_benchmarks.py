@@ -4,11 +4,9 @@ docs/performance.md)."""
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from repo import ROOT
 
 
 @pytest.mark.slow
