@@ -15,10 +15,14 @@ import numpy as np
 import pytest
 from engine_check import KEYS, agree
 
+from ibnlf_ros.offline.draws import (
+    draw_feasible,
+    sample_initial_states,
+    step_disturbance,
+    with_limits,
+)
 from ibnlf_ros.offline.engine import clib as cengine
 from ibnlf_ros.offline.engine.batch import _factor, simulate_batch_fast
-from ibnlf_ros.offline.montecarlo import sample_initial_states
-from ibnlf_ros.offline.safety import _disturbance, draw_feasible, with_limits
 from ibnlf_ros.offline.simulate import simulate, simulate_batch
 
 
@@ -59,7 +63,7 @@ def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned
     draws = draw_feasible(sc.with_duration(1.0), 4, seed=2)
     d = 10.0 * draws['d']                                  # beyond the promise, on purpose
     args = (sc, draws['q0'], np.zeros_like(draws['q0']), draws['payload'])
-    a = simulate_batch(*args, disturbance=_disturbance(d, draws['t_on'], draws['t_off']),
+    a = simulate_batch(*args, disturbance=step_disturbance(d, draws['t_on'], draws['t_off']),
                        track=1)
     b = simulate_batch_fast(*args, step_disturbance=(d, draws['t_on'], draws['t_off']),
                             track=1, engine='c')

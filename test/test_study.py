@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from ibnlf_ros.offline.study import StudySpec, cvar, run_chunk, run_study, study_scenario
 from ibnlf_ros.offline import study
+from ibnlf_ros.offline.study import StudySpec, cvar, run_chunk, run_study, study_scenario
 
 # tiny: 3 runs in chunks of 2, 0.2 s each, so the whole file costs seconds
 SPEC = StudySpec('paper', runs=3, seed=5, chunk=2, duration=0.2)

@@ -4,7 +4,7 @@
 together (vectorised, as ``montecarlo``), then sweeps a disturbance beyond the bound:
 
 - initial positions uniform inside 0.9 kc about box_center (reachable, at rest; for a URDF
-  model by IK, see ``montecarlo``), payloads U(0, 1) kg;
+  model by IK, see ``draws``), payloads U(0, 1) kg;
 - per run a constant disturbance (from t = 0) or a step (on, and maybe off again), each joint
   d_j = u_j bound_j with u_j ~ U(-1, 1) and bound_j = 0.8 L_j - max over the box |G_j|
   (the feasibility condition, with the run's payload);
@@ -15,12 +15,9 @@ The sweep puts a constant disturbance on one joint from t = 1 s with a load rati
 RRP arm outward on the prismatic joint 3; for a URDF model on the joint with the largest
 max |G_j| / L_j (joint 2 of the Panda), along gravity at the run's start (the sign of -G_j).
 
-max over the box |G_j| is closed-form for the RRP arm. For a URDF model it is sampled:
-``GRAVITY_SAMPLES`` = 4000 configurations uniform within the joint limits whose tip lies in
-the box (rejection sampling, a fixed seed), G_j = G0_j + m G1_j linear in the payload m (a
-point mass at the tip), the maximum over the samples times ``GRAVITY_SAFETY`` = 1.1 plus
-1e-6 N m. A sample's maximum is a lower bound of the true one; on the Panda 4000 samples came
-within 4 % of the maximum over 60000 (joints 2-7), hence the factor.
+max over the box |G_j| is closed-form for the RRP arm and sampled for a URDF model (the draws
+and the bound are in ``ibnlf_ros.offline.draws``); the runs go through ``driver`` in chunks of
+``--batch`` (``driver.SAFETY``).
 
 Writes DIR/runs.csv (one row per run, the sweep's rows with ``set = sweep``), DIR/summary.json
 and DIR/figure.png. Exits 4 when a run inside the feasible set left the box.
@@ -29,7 +26,7 @@ and DIR/figure.png. Exits 4 when a run inside the feasible set left the box.
 from __future__ import annotations
 
 import argparse
-import csv
+import dataclasses
 import json
 import sys
 import time
@@ -41,154 +38,48 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
-from .montecarlo import sample_initial_states
-from .simulate import EXIT_LEFT_THE_BOX, simulate_batch
+from .draws import (
+    DEFAULT_LIMIT,
+    FEASIBLE_FRACTION,
+    GRAVITY_SAFETY,
+    GRAVITY_SAMPLES,
+    disturbance_bound,
+    draw_feasible,
+    draw_sweep,
+    gravity_bound,
+    gravity_samples,
+    is_rrp,
+    sweep_joint,
+    with_limits,
+)
+from .driver import (
+    SAFETY,
+    add_limit_argument,
+    add_noise_argument,
+    command_line,
+    default_limit,
+    robot_steps,
+    run_chunks,
+    write_csv,
+    write_json,
+)
+from .progress import ChunkBar
+from .simulate import EXIT_LEFT_THE_BOX
+from .summary import concatenate, figures
 
+# the draws and the bound are draws' (named here too, as before they moved)
 __all__ = ['FEASIBLE_FRACTION', 'GRAVITY_SAMPLES', 'GRAVITY_SAFETY', 'DEFAULT_LIMIT',
            'is_rrp', 'gravity_bound', 'gravity_samples', 'disturbance_bound', 'with_limits',
            'sweep_joint', 'draw_feasible', 'run_study', 'run_sweep', 'main']
 
-FEASIBLE_FRACTION = 0.8     # |d_j| + max |G_j| <= 0.8 L_j: 20 % of each limit kept to brake
-GRAVITY_SAMPLES = 4000      # in-box configurations the URDF gravity bound is the maximum of
-GRAVITY_SAFETY = 1.1        # ... times this (a sampled maximum is a lower bound)
-DEFAULT_LIMIT = 100.0       # --limit of the RRP arm; a URDF model keeps its own limits
-
-
-def is_rrp(sc: Scenario) -> bool:
-    """True for the hand-written RRP arm on both sides (controller and plant)."""
-    return sc.controller.get('robot', 'rrp') == 'rrp' and sc.plant.get('model', 'rrp') == 'rrp'
-
-
-_GRAVITY: dict = {}
-
-
-def gravity_samples(sc: Scenario, samples: int = GRAVITY_SAMPLES, seed: int = 20260113):
-    """(q (S, n), G0 (S, n), G1 (S, n)) of a URDF plant: S configurations uniform within the
-    joint limits with the tip inside the box, gravity G0 without payload and G1 per kg of
-    payload at the tip (G = G0 + m G1). Cached per plant, box and sample count."""
-    p = sc.controller_params
-    key = json.dumps([sc.plant, p.kc.tolist(), p.box_center.tolist(), samples, seed],
-                     sort_keys=True, default=str)
-    if key in _GRAVITY:
-        return _GRAVITY[key]
-    kin = sc.kinematics
-    if kin.position_limits is None:
-        raise ScenarioError(f'scenario {sc.name}: the gravity bound samples the joint limits, '
-                            f'and the model gives none for every joint of '
-                            f'{list(kin.joint_names)}')
-    lo, hi = kin.position_limits
-    rng = np.random.default_rng(seed)
-    found, tried = [], 0
-    while sum(len(f) for f in found) < samples:
-        if tried > 1000 * samples:
-            raise ScenarioError(f'scenario {sc.name}: {sum(len(f) for f in found)} of {samples} '
-                                f'configurations within the joint limits put the tip in the '
-                                f'box in {tried} tries; expected a box the arm reaches')
-        q = rng.uniform(lo, hi, (4096, kin.n))
-        tried += len(q)
-        x = kin.fk(q)
-        found.append(q[np.all(np.abs(x - p.box_center) < p.kc, axis=1)])
-    q = np.concatenate(found)[:samples]
-    cfg = PlantConfig(sc.plant)
-    G0 = cfg.make_dynamics(0.0).gravity(q)
-    G1 = cfg.make_dynamics(1.0).gravity(q) - G0
-    _GRAVITY.clear()
-    _GRAVITY[key] = (q, G0, G1)
-    return _GRAVITY[key]
-
-
-def gravity_bound(sc: Scenario, payload) -> np.ndarray:
-    """max over the box |G_j(q)| per joint, (N, n), for payloads (N,).
-
-    RRP arm [N m, N m, N]: G = [0, -m3 g q3 sin q2, m3 g cos q2] (SPEC section 3). By the IK,
-    q3 sin q2 = b = sqrt(x2^2 + x3^2 - l1^2) <= sqrt(kc2^2 + kc3^2 - l1^2), and
-    |cos q2| <= 1, approached next to the unreachable cylinder.
-
-    URDF model: GRAVITY_SAFETY max over the in-box samples of ``gravity_samples`` of
-    |G0_j + m G1_j| + 1e-6, per payload m (module docstring).
-    """
-    if not is_rrp(sc):
-        _, G0, G1 = gravity_samples(sc)
-        m = np.atleast_1d(np.asarray(payload, dtype=float))
-        out = np.empty((m.size, G0.shape[1]))
-        for lo in range(0, m.size, 64):
-            mm = m[lo:lo + 64, None, None]
-            out[lo:lo + 64] = np.max(np.abs(G0[None] + mm * G1[None]), axis=1)
-        out = GRAVITY_SAFETY * out + 1e-6
-        return out.reshape(np.shape(payload) + (G0.shape[1],))
-    dyn = PlantConfig(sc.plant).dynamics
-    m3 = dyn.effective_masses[2] + np.asarray(payload, dtype=float)
-    kc = sc.controller_params.kc
-    mg = m3 * dyn.gravity
-    b_max = float(np.sqrt(max(kc[1] ** 2 + kc[2] ** 2 - dyn.l1 ** 2, 0.0)))
-    return np.stack([0.0 * mg, mg * b_max, mg], axis=-1)
-
-
-def disturbance_bound(sc: Scenario, payload, fraction: float = FEASIBLE_FRACTION) -> np.ndarray:
-    """Largest |d_j| the promise covers: fraction L_j - max |G_j|, (N, n), floored at 0."""
-    lim = sc.controller_params.effort_limit
-    return np.maximum(fraction * lim - gravity_bound(sc, payload), 0.0)
-
-
-def with_limits(sc: Scenario, limit: float | None, noise: tuple[float, float],
-                duration: float | None = None, seed: int = 0) -> Scenario:
-    """The scenario with effort limits on both sides (controller and plant) and noise.
-
-    ``limit`` None keeps the scenario's limits (a URDF's own); per-joint arrays are sized by
-    the model's joint count.
-    """
-    ctrl, plant = dict(sc.controller), dict(sc.plant)
-    n = PlantConfig(sc.plant).n
-    if limit is not None:
-        ctrl['effort_limit'] = [float(limit)] * n
-        plant['effort_limit'] = [float(limit)] * n
-    plant.update(noise_position_std=float(noise[0]), noise_velocity_std=float(noise[1]),
-                 noise_seed=int(seed), disturbance=[0.0] * n)
-    return Scenario(sc.name, sc.path, float(duration or sc.duration), ctrl, plant, sc.reference)
-
-
-def draw_feasible(sc: Scenario, n: int, seed: int = 0, max_payload: float = 1.0) -> dict:
-    """n runs from the feasible set: initial states, payloads and disturbances."""
-    rng = np.random.default_rng(seed + 7919)
-    q0, payload, x0 = sample_initial_states(sc, n, seed, fill=0.9, max_payload=max_payload)
-    bound = disturbance_bound(sc, payload)
-    d = bound * rng.uniform(-1.0, 1.0, bound.shape)
-    step = rng.uniform(size=n) < 0.5
-    T = sc.duration
-    t_on = np.where(step, rng.uniform(0.5, 0.6 * T, n), 0.0)
-    goes_off = step & (rng.uniform(size=n) < 0.5)
-    t_off = np.where(goes_off, t_on + rng.uniform(0.1 * T, 0.4 * T, n), np.inf)
-    return {'q0': q0, 'x0': x0, 'payload': payload, 'd': d, 't_on': t_on, 't_off': t_off,
-            'kind': np.where(step, 'step', 'constant'), 'bound': bound}
-
-
-def _disturbance(d, t_on, t_off):
-    def at(t: float) -> np.ndarray:
-        return d * ((t >= t_on) & (t < t_off))[:, None]
-    return at
-
 
 def _chunked(sc, draws, batch, label, progress, **faults) -> dict:
-    """simulate_batch over chunks of ``batch`` runs; concatenated per-run summaries."""
-    n = len(draws['payload'])
-    parts = []
-    for lo in range(0, n, batch):
-        sl = slice(lo, min(lo + batch, n))
-        cb = progress(f'{label} runs {lo + 1}-{sl.stop} of {n}') if progress else None
-        log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
-                             draws['payload'][sl], progress=cb, record=False,
-                             disturbance=_disturbance(draws['d'][sl], draws['t_on'][sl],
-                                                      draws['t_off'][sl]),
-                             freeze_diverged=True, **faults)
-        parts.append(log['summary'])
-    out = {}
-    for key in parts[0]:
-        if key == 'late_samples':
-            out[key] = parts[0][key]
-        else:
-            out[key] = np.concatenate([p[key] for p in parts])
-    out['rms_z_late'] = np.sqrt(np.sum(out['sum_sq_z_late'], axis=1)
-                                / max(out['late_samples'], 1))
+    """The drawn runs in chunks of ``batch`` (``driver.SAFETY`` with the faults): their
+    summaries as one, and the figure the tables read (rms_z_late)."""
+    settings = dataclasses.replace(SAFETY, chunk=batch, **faults)
+    out = concatenate([log['summary'] for log in run_chunks(sc, draws, settings, label,
+                                                            progress)])
+    out['rms_z_late'] = figures(out, PlantConfig(sc.plant).dt)['rms_z_late']
     return out
 
 
@@ -199,34 +90,12 @@ def run_study(sc: Scenario, n: int, seed: int = 0, batch: int = 250, progress=No
     return draws, _chunked(sc, draws, batch, 'feasible set', progress, **faults)
 
 
-def sweep_joint(sc: Scenario) -> int:
-    """The joint the sweep loads: 2 (the prismatic q3) for the RRP arm, else the joint with
-    the largest max |G_j| / L_j without payload."""
-    if is_rrp(sc):
-        return 2
-    lim = sc.controller_params.effort_limit
-    return int(np.argmax(gravity_bound(sc, np.zeros(1))[0] / lim))
-
-
 def run_sweep(sc: Scenario, levels, runs_per_level: int, seed: int = 1, batch: int = 250,
               progress=None, **faults) -> tuple[dict, dict]:
     """Constant d_j from t = 1 s at load ratios (|d_j| + max |G_j|) / L_j = levels, on the
-    joint of ``sweep_joint``: outward d_3 for the RRP arm, along gravity for a URDF model."""
-    levels = np.asarray(levels, dtype=float)
-    n = levels.size * runs_per_level
-    q0, payload, x0 = sample_initial_states(sc, n, seed, fill=0.9, max_payload=1.0)
-    lim = sc.controller_params.effort_limit
-    level = np.repeat(levels, runs_per_level)
-    j = sweep_joint(sc)
-    d = np.zeros(q0.shape)
-    d[:, j] = np.maximum(level * lim[j] - gravity_bound(sc, payload)[:, j], 0.0)
-    if not is_rrp(sc):
-        # along gravity at the start: the joint then holds |G_j| + |d_j|
-        g = PlantConfig(sc.plant).make_dynamics(0.0, payload).gravity(q0)[:, j]
-        d[:, j] *= np.where(g > 0.0, -1.0, 1.0)
-    draws = {'q0': q0, 'x0': x0, 'payload': payload, 'd': d, 't_on': np.full(n, 1.0),
-             't_off': np.full(n, np.inf), 'kind': np.full(n, 'sweep'), 'level': level,
-             'bound': disturbance_bound(sc, payload)}
+    joint of ``sweep_joint``: outward d_3 for the RRP arm, along gravity for a URDF model
+    (``draws.draw_sweep``)."""
+    draws = draw_sweep(sc, levels, runs_per_level, seed)
     return draws, _chunked(sc, draws, batch, 'sweep', progress, **faults)
 
 
@@ -234,30 +103,6 @@ def _load_ratio(sc, draws) -> np.ndarray:
     """max_j (|d_j| + max |G_j|) / L_j per run: <= 0.8 is inside the promise."""
     lim = sc.controller_params.effort_limit
     return np.max((np.abs(draws['d']) + gravity_bound(sc, draws['payload'])) / lim, axis=1)
-
-
-def _bar(stream):
-    """A progress printer per chunk: a bar over sim time, refreshed about once a second."""
-    def for_chunk(label: str):
-        last = [0.0]
-
-        def cb(t: float, total=None) -> None:
-            now = time.monotonic()
-            if now - last[0] < 1.0 and t < _bar.total:
-                return
-            last[0] = now
-            frac = min(t / _bar.total, 1.0)
-            filled = int(30 * frac)
-            stream.write(f'\r  {label}: [{"#" * filled}{"." * (30 - filled)}] '
-                         f'{100 * frac:5.1f} %')
-            if frac >= 1.0:
-                stream.write('\n')
-            stream.flush()
-        return cb
-    return for_chunk
-
-
-_bar.total = 1.0
 
 
 def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
@@ -279,14 +124,12 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
                          round(float(res['rms_z_late'][i]), 6),
                          round(float(np.max(res['max_weight_norms'][i])), 4)])
     nj = study[0]['d'].shape[1]
-    with open(out / 'runs.csv', 'w', newline='') as fh:
-        w = csv.writer(fh)
-        w.writerow(['set', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
-                    *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', 'load_ratio',
-                    'violations', 'max_abs_x_over_kc', 'peak_shortfall',
-                    *[f'peak_tau_{j + 1}' for j in range(nj)], 'rms_z_late',
-                    'max_weight_norm'])
-        w.writerows(rows)
+    write_csv(out / 'runs.csv',
+              ['set', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
+               *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', 'load_ratio',
+               'violations', 'max_abs_x_over_kc', 'peak_shortfall',
+               *[f'peak_tau_{j + 1}' for j in range(nj)], 'rms_z_late', 'max_weight_norm'],
+              rows)
     draws, res = study
     viol = res['violations']
     summary = dict(meta, **{
@@ -325,7 +168,7 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
                                                                    .max(axis=1)))})
         summary['sweep'] = table
         summary['sweep_joint'] = sweep_joint(sc) + 1
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    write_json(out / 'summary.json', summary)
     _figure(out / 'figure.png', sc, study, sweep, summary)
     return summary
 
@@ -382,13 +225,10 @@ def main(argv=None) -> int:
     ap.add_argument('scenario', help='paper, tuned, or a path to a scenario YAML')
     ap.add_argument('--runs', type=int, default=200, help='runs in the feasible set (200)')
     ap.add_argument('--out', type=Path, required=True, help='output directory')
-    ap.add_argument('--limit', type=float, default=None,
-                    help='effort limit on every joint, controller and plant (default 100 for '
-                         'the RRP arm; a URDF model keeps its own, e.g. 87/12 N m on the Panda)')
+    add_limit_argument(ap, ', e.g. 87/12 N m on the Panda')
     ap.add_argument('--duration', type=float, default=10.0, help='run length [s] (default 10)')
     ap.add_argument('--seed', type=int, default=0)
-    ap.add_argument('--noise', type=float, nargs=2, default=[1e-4, 1e-3],
-                    metavar=('Q_STD', 'DQ_STD'), help='measurement noise (1e-4 1e-3)')
+    add_noise_argument(ap)
     ap.add_argument('--drop-every', type=int, default=0, help='lose every n-th state (0: off)')
     ap.add_argument('--delay-steps', type=int, default=0, help='state delay in samples')
     ap.add_argument('--sweep-runs', type=int, default=24, help='runs per sweep level (24)')
@@ -409,34 +249,32 @@ def main(argv=None) -> int:
         return 2
     try:
         base = load_scenario(a.scenario)
-        if a.limit is None and is_rrp(base):
-            a.limit = DEFAULT_LIMIT
+        a.limit = default_limit(a.limit, base)
         sc = with_limits(base, a.limit, tuple(a.noise), a.duration, a.seed)
         _ = sc.controller_params        # refuse bad limits before simulating
     except (ScenarioError, ValueError) as exc:
         print(f'safety: {exc}', file=sys.stderr)
         return 2
     faults = {'drop_every': a.drop_every, 'delay_steps': a.delay_steps}
-    bar = _bar(sys.stderr)
+    bar = ChunkBar(sys.stderr)
     t0 = time.perf_counter()
     print(f'safety: {a.runs} runs of {sc.name} in the feasible set, {a.duration:g} s each, '
           f'effort_limit {sc.controller_params.effort_limit.tolist()}', file=sys.stderr)
-    _bar.total = sc.duration
+    bar.total = sc.duration
     study = run_study(sc, a.runs, a.seed, a.batch, bar, **faults)
-    steps = a.runs * (round(sc.duration / PlantConfig(sc.plant).dt) + 1)
+    steps = robot_steps(sc, a.runs)
     sweep = (None, None)
     if not a.no_sweep:
         ssc = with_limits(base, a.limit, tuple(a.noise), a.sweep_duration, a.seed + 1)
         levels = np.round(np.arange(0.6, 1.21, 0.05), 2)
-        _bar.total = ssc.duration
+        bar.total = ssc.duration
         sweep = run_sweep(ssc, levels, a.sweep_runs, a.seed + 1, a.batch, bar, **faults)
-        steps += levels.size * a.sweep_runs * (round(ssc.duration / PlantConfig(ssc.plant).dt)
-                                               + 1)
+        steps += robot_steps(ssc, levels.size * a.sweep_runs)
     wall = time.perf_counter() - t0
     meta = {'runs': a.runs, 'duration': sc.duration, 'seed': a.seed, 'noise': a.noise,
             'drop_every': a.drop_every, 'delay_steps': a.delay_steps, 'wall_time': wall,
             'robot_steps_per_second': steps / wall,
-            'command': 'safety ' + ' '.join(sys.argv[1:] if argv is None else argv)}
+            'command': command_line('safety', argv)}
     summary = write_outputs(a.out, sc, study, sweep, meta)
     f = summary['feasible']
     print(json.dumps(summary, indent=2))

@@ -25,23 +25,12 @@ from ibnlf_ros.core.metrics import compute_metrics
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
+from .progress import sim_time_printer
+from .summary import RunSummary
+
 __all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
            'choose_engine',
            'EXIT_LEFT_THE_BOX', 'main']
-
-
-def _progress_printer(stream, total_s: float):
-    last = [time.monotonic()]
-
-    def cb(t: float) -> None:
-        now = time.monotonic()
-        if now - last[0] >= 1.0 or t >= total_s:
-            last[0] = now
-            stream.write(f'\r  sim time {t:7.3f} / {total_s:.3f} s ({100 * t / total_s:5.1f} %)')
-            if t >= total_s:
-                stream.write('\n')
-            stream.flush()
-    return cb
 
 
 EXIT_LEFT_THE_BOX = 4      # simulate's (and demo's) exit status when a run violated the box
@@ -121,18 +110,13 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         for k in ('tau', 'q', 'dq', 'shortfall'):
             log[k] = np.empty((steps + 1, n, nj))
     log_flags = {k: np.empty((steps + 1, n), dtype=bool) for k in ('violation', 'saturated')}
-    summary = {'violations': np.zeros(n, dtype=int), 'max_abs_x_over_kc': np.zeros((n, 3)),
-               'peak_tau': np.zeros((n, nj)), 'peak_shortfall': np.zeros((n, nj)),
-               'max_weight_norms': np.zeros((n, 3)), 'sum_sq_z_late': np.zeros((n, 3)),
-               'late_samples': 0, 'sum_sq_z': np.zeros(n), 'max_norm_z': np.zeros(n),
-               'sum_sq_tau': np.zeros(n), 'limited_samples': np.zeros(n, dtype=int),
-               'samples': np.zeros(n, dtype=int)}     # control samples per run
+    acc = RunSummary(n, nj, late_from=sc.duration - 4.0)
+    extra = {}                 # the summary's extras: tracked run, step times, divergence
     if track is not None:
-        summary['track_x'] = np.empty((steps + 1, 3))
-        summary['track_x_ref'] = np.empty((steps + 1, 3))
+        extra['track_x'] = np.empty((steps + 1, 3))
+        extra['track_x_ref'] = np.empty((steps + 1, 3))
     if timing:
-        summary['step_seconds'] = np.zeros(steps + 1)
-    late_from = sc.duration - 4.0
+        extra['step_seconds'] = np.zeros(steps + 1)
     if disturbance is not None:
         cfg.disturbance_start = 0.0          # the callable decides when it acts
     delayed = []
@@ -161,8 +145,8 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
             log_flags['violation'][k] = log_flags['violation'][k - 1]
             log_flags['saturated'][k] = log_flags['saturated'][k - 1]
             if track is not None:
-                summary['track_x'][k] = summary['track_x'][k - 1]
-                summary['track_x_ref'][k] = summary['track_x_ref'][k - 1]
+                extra['track_x'][k] = extra['track_x'][k - 1]
+                extra['track_x_ref'][k] = extra['track_x_ref'][k - 1]
             continue
         xd, dxd, ddxd = ref.sample(t_meas * 1e-9)
         dt = 0.0 if t_prev is None else (t_meas - t_prev) * 1e-9
@@ -171,32 +155,18 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         if timing:
             t0 = time.perf_counter()
             tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
-            summary['step_seconds'][k] = time.perf_counter() - t0
+            extra['step_seconds'][k] = time.perf_counter() - t0
         else:
             tau, d = ctrl.step(q, dq, xl, dxd, ddxd, dt)
         if shift:
             d = dataclasses.replace(d, x=d.x + center)
         x_true = kin.fk(arm.q)
         ratio = np.abs(x_true - center) / params.kc                 # the true position, at t_k
-        nz2 = np.sum(d.z * d.z, axis=-1)
-        summary['sum_sq_z'] += nz2
-        np.maximum(summary['max_norm_z'], np.sqrt(nz2), out=summary['max_norm_z'])
-        summary['sum_sq_tau'] += np.sum(tau * tau, axis=-1)
-        summary['limited_samples'] += np.any(np.abs(d.tau_unsaturated) > params.effort_limit,
-                                               -1)
-        summary['samples'] += 1
+        acc.update(t, d.z, tau, ratio, d.shortfall, d.weight_norms,
+                   np.any(np.abs(d.tau_unsaturated) > params.effort_limit, -1))
         if track is not None:
-            summary['track_x'][k] = x_true[track]
-            summary['track_x_ref'][k] = np.broadcast_to(xd, (n, 3))[track]
-        summary['violations'] += np.any(ratio >= 1.0, axis=-1)
-        np.maximum(summary['max_abs_x_over_kc'], ratio, out=summary['max_abs_x_over_kc'])
-        np.maximum(summary['peak_tau'], np.abs(tau), out=summary['peak_tau'])
-        np.maximum(summary['peak_shortfall'], d.shortfall, out=summary['peak_shortfall'])
-        np.maximum(summary['max_weight_norms'], d.weight_norms,
-                   out=summary['max_weight_norms'])
-        if t >= late_from:
-            summary['sum_sq_z_late'] += d.z * d.z
-            summary['late_samples'] += 1
+            extra['track_x'][k] = x_true[track]
+            extra['track_x_ref'][k] = np.broadcast_to(xd, (n, 3))[track]
         if record:
             for key, val in (('x', d.x), ('x_ref', np.broadcast_to(xd, (n, 3))), ('z', d.z),
                              ('omega', d.omega), ('tau', tau), ('tau_x', d.tau_x),
@@ -212,9 +182,9 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
             progress(t)
     log.update(log_flags)
     if freeze_diverged:
-        summary['diverged'] = arm.diverged.copy()
-        summary['diverged_at'] = arm.diverged_at.copy()
-    log['summary'] = summary
+        extra['diverged'] = arm.diverged.copy()
+        extra['diverged_at'] = arm.diverged_at.copy()
+    log['summary'] = acc.finalise(**extra)
     log['t'] = np.arange(steps + 1) * dt_ns * 1e-9
     log['kc'] = params.kc
     log['box_center'] = center
@@ -332,7 +302,7 @@ def main(argv=None) -> int:
     print(f'simulate: engine {why}', file=sys.stderr)
     t0 = time.perf_counter()
     try:
-        run = simulate(sc, progress=_progress_printer(sys.stderr, sc.duration),
+        run = simulate(sc, progress=sim_time_printer(sys.stderr, sc.duration),
                        engine=engine)
     except RuntimeError as exc:         # NotImplementedError, or no C compiler
         if not isinstance(exc, (NotImplementedError, *_build_errors(engine))):

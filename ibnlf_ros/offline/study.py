@@ -30,7 +30,7 @@ law, and run 0 of every law overlaid).
 from __future__ import annotations
 
 import argparse
-import csv
+import dataclasses
 import json
 import math
 import os
@@ -46,8 +46,21 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
-from .safety import DEFAULT_LIMIT, _disturbance, draw_feasible, is_rrp, with_limits
-from .simulate import simulate_batch
+from .draws import draw_feasible, is_rrp, with_limits
+from .driver import (
+    STUDY,
+    RunSettings,
+    add_limit_argument,
+    add_noise_argument,
+    command_line,
+    default_limit,
+    robot_steps,
+    simulate_chunk,
+    write_csv,
+    write_json,
+)
+from .progress import ProgressBar
+from .summary import FIGURES, figures
 
 __all__ = ['StudySpec', 'REFERENCES', 'ENGINES', 'study_scenario', 'run_chunk', 'run_study',
            'summarise', 'write_outputs', 'cvar', 'main']
@@ -55,8 +68,7 @@ __all__ = ['StudySpec', 'REFERENCES', 'ENGINES', 'study_scenario', 'run_chunk', 
 REFERENCES = ('scenario', 'graze', 'waypoints')
 ENGINES = ('local', 'dask')
 GRAZE = 0.97             # graze: peak |x_d,i| = GRAZE kc_i
-RUN_KEYS = ('rms_z', 'rms_z_late', 'max_z', 'violations', 'min_margin', 'peak_tau', 'rms_tau',
-            'saturation_time')
+RUN_KEYS = FIGURES        # the per-run figures of a chunk (summary.figures), saved and tabled
 
 
 @dataclass(frozen=True)
@@ -95,6 +107,12 @@ class StudySpec:
     @property
     def chunks(self) -> int:
         return math.ceil(self.runs / self.chunk)
+
+    def settings(self, law: str) -> RunSettings:
+        """How a chunk of this study runs under ``law`` (``driver.STUDY``, this spec's chunk,
+        noise seeded per chunk by the seed, the compiled engine for iblf if asked)."""
+        return dataclasses.replace(STUDY, chunk=self.chunk, law=law, noise_seed=self.seed,
+                                   compiled=self.compiled and law == 'iblf')
 
     def key(self) -> dict:
         d = asdict(self)
@@ -172,42 +190,17 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
         raise ValueError(f'chunk index must be in 0..{spec.chunks - 1}, got {index}')
     sc = study_scenario(spec)
     draws = _draws(spec, sc)
-    sl = slice(index * spec.chunk, min((index + 1) * spec.chunk, spec.runs))
-    plant = dict(sc.plant, noise_seed=int(spec.seed) * 1_000_003 + index)
-    sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, plant, sc.reference)
-    dt = PlantConfig(sc.plant).dt
-    if spec.compiled and law == 'iblf':
-        from .engine.batch import simulate_batch_fast
-        log = simulate_batch_fast(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
-                                  draws['payload'][sl], progress=progress, record=False,
-                                  step_disturbance=(draws['d'][sl], draws['t_on'][sl],
-                                                    draws['t_off'][sl]),
-                                  track=0 if index == 0 else None, timing=True,
-                                  engine='c',
-                                  freeze_diverged=True)
-    else:
-        log = simulate_batch(sc, draws['q0'][sl], np.zeros_like(draws['q0'][sl]),
-                             draws['payload'][sl], progress=progress, record=False,
-                             disturbance=_disturbance(draws['d'][sl], draws['t_on'][sl],
-                                                      draws['t_off'][sl]),
-                             law=law, track=0 if index == 0 else None, timing=True,
-                             freeze_diverged=True)
+    settings = spec.settings(law)
+    sl = settings.runs_of(index, spec.runs)
+    log = simulate_chunk(sc, draws, settings, index, progress)
     s = log['summary']
-    k = s['samples']
-    out = {
-        'rms_z': np.sqrt(s['sum_sq_z'] / k),
-        'rms_z_late': np.sqrt(np.sum(s['sum_sq_z_late'], axis=1) / max(s['late_samples'], 1)),
-        'max_z': s['max_norm_z'],
-        'violations': s['violations'],
-        'min_margin': 1.0 - np.max(s['max_abs_x_over_kc'], axis=1),
-        'peak_tau': np.max(s['peak_tau'], axis=1),
-        'rms_tau': np.sqrt(s['sum_sq_tau'] / k),
-        'saturation_time': s['limited_samples'] * dt,
+    out = figures(s, PlantConfig(sc.plant).dt)
+    out.update({
         # wall time of one robot's control step: the batched step over the chunk's runs
         'step_seconds': s['step_seconds'] / (sl.stop - sl.start),
         # runs whose plant state diverged, held there from then on (SimulatedArm)
         'diverged': s.get('diverged', np.zeros(sl.stop - sl.start, dtype=bool)),
-    }
+    })
     if index == 0:
         out['track_t'] = log['t']
         out['track_x'] = s['track_x']
@@ -237,39 +230,7 @@ def _check_manifest(out: Path, spec: StudySpec) -> None:
             raise ValueError(f'{out} holds a study with other settings (was, now): {diff}; '
                              'use another --out or the same settings to resume')
     else:
-        man.write_text(json.dumps(spec.key(), indent=2) + '\n')
-
-
-class ProgressBar:
-    """One line per study: chunks done of all, and sim time within the running chunk."""
-
-    def __init__(self, stream, total_chunks: int, duration: float) -> None:
-        self.stream, self.total, self.duration = stream, total_chunks, duration
-        self.done, self.last, self.label = 0, 0.0, ''
-
-    def chunk(self, label: str):
-        self.label = label
-
-        def cb(t: float) -> None:
-            now = time.monotonic()
-            if now - self.last >= 1.0 or t >= self.duration:
-                self.last = now
-                self.draw(t / self.duration)
-        return cb
-
-    def draw(self, frac_in_chunk: float = 0.0) -> None:
-        frac = min((self.done + frac_in_chunk) / self.total, 1.0)
-        filled = int(30 * frac)
-        self.stream.write(f'\r  [{"#" * filled}{"." * (30 - filled)}] {100 * frac:5.1f} % '
-                          f'chunk {min(self.done + 1, self.total)}/{self.total} {self.label:24}')
-        self.stream.flush()
-
-    def finish_chunk(self) -> None:
-        self.done += 1
-        self.draw()
-        if self.done == self.total:
-            self.stream.write('\n')
-            self.stream.flush()
+        write_json(man, spec.key())
 
 
 def run_study(spec: StudySpec, laws, out: Path, engine: str = 'local', address=None,
@@ -405,20 +366,17 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict
     sc = study_scenario(spec)
     draws = _draws(spec, sc)
     table = summarise(results)
-    with open(out / 'runs.csv', 'w', newline='') as fh:
-        w = csv.writer(fh)
-        nj = draws['d'].shape[1]
-        w.writerow(['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
-                    *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', *RUN_KEYS])
-        for law, r in results.items():
-            for i in range(spec.runs):
-                w.writerow([law, i, draws['kind'][i], *draws['x0'][i].tolist(),
-                            float(draws['payload'][i]), *draws['d'][i].tolist(),
-                            float(draws['t_on'][i]), float(draws['t_off'][i]),
-                            *[r[k][i].item() for k in RUN_KEYS]])
+    nj = draws['d'].shape[1]
+    write_csv(out / 'runs.csv',
+              ['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
+               *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', *RUN_KEYS],
+              ([law, i, draws['kind'][i], *draws['x0'][i].tolist(), float(draws['payload'][i]),
+                *draws['d'][i].tolist(), float(draws['t_on'][i]), float(draws['t_off'][i]),
+                *[r[k][i].item() for k in RUN_KEYS]]
+               for law, r in results.items() for i in range(spec.runs)))
     summary = dict(meta, scenario=sc.name, spec=spec.key(), duration=sc.duration,
                    effort_limit=sc.controller_params.effort_limit.tolist(), laws=table)
-    (out / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    write_json(out / 'summary.json', summary)
     head = (f'{sc.name}, {spec.runs} runs of {sc.duration:g} s, reference {spec.reference}, '
             f'effort_limit {sc.controller_params.effort_limit.tolist()}, seed {spec.seed}\n\n')
     (out / 'table.md').write_text(head + table_markdown(table))
@@ -496,11 +454,8 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--chunk', type=int, default=100, help='runs simulated together (100)')
     ap.add_argument('--duration', type=float, default=None, help='run length [s]')
-    ap.add_argument('--limit', type=float, default=None,
-                    help='effort limit on every joint, controller and plant (default 100 for '
-                         'the RRP arm; a URDF model keeps its own)')
-    ap.add_argument('--noise', type=float, nargs=2, default=[1e-4, 1e-3],
-                    metavar=('Q_STD', 'DQ_STD'), help='measurement noise (1e-4 1e-3)')
+    add_limit_argument(ap)
+    add_noise_argument(ap)
     ap.add_argument('--reference', default='scenario', choices=REFERENCES)
     ap.add_argument('--engine', default='local', choices=ENGINES,
                     help='local (default, in this process) or dask (one task per chunk)')
@@ -521,8 +476,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     try:
-        if a.limit is None and is_rrp(load_scenario(a.scenario)):
-            a.limit = DEFAULT_LIMIT
+        a.limit = default_limit(a.limit, a.scenario)
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
                          tuple(a.noise), a.reference,
                          bool(a.compiled or a.compiled_engine))
@@ -539,10 +493,10 @@ def main(argv=None) -> int:
         print(f'study: {exc}', file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
-    steps = res['computed'] * spec.chunk * (round(sc.duration / PlantConfig(sc.plant).dt) + 1)
+    steps = robot_steps(sc, res['computed'] * spec.chunk)
     meta = {'wall_time': wall, 'chunks_computed': res['computed'],
             'robot_steps_per_second': steps / wall if res['computed'] else None,
-            'command': 'study ' + ' '.join(sys.argv[1:] if argv is None else argv)}
+            'command': command_line('study', argv)}
     write_outputs(a.out, spec, res['results'], meta)
     print((a.out / 'table.md').read_text())
     print(f'study: wrote {a.out}/table.md, summary.json, runs.csv, figure.png '

@@ -43,6 +43,8 @@ from ibnlf_ros.core.rbf import RBFNetwork
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
+from ..summary import RunSummary
+
 __all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
            'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
 
@@ -236,22 +238,18 @@ def run(st: SimpleNamespace, block, progress=None, timing: bool = False,
 
 def finish(st: SimpleNamespace, step_seconds=None, freeze_diverged: bool = False) -> dict:
     """The log and summary of ``simulate_batch`` from a run ``run`` has advanced."""
-    counts, peaks, sums, n, steps = st.counts, st.peaks, st.sums, st.n, st.steps
-    summary = {'violations': counts[0].copy(), 'max_abs_x_over_kc': peaks[0],
-               'peak_tau': peaks[1], 'peak_shortfall': peaks[2], 'max_weight_norms': peaks[3],
-               'sum_sq_z_late': sums[0],
-               'late_samples': int(np.count_nonzero(st.tk >= st.late_from)),
-               'sum_sq_z': sums[1, :, 0].copy(), 'max_norm_z': peaks[4, :, 0].copy(),
-               'sum_sq_tau': sums[1, :, 1].copy(), 'limited_samples': counts[1].copy(),
-               'samples': np.full(n, steps + 1)}
+    extra = {}
     if st.track is not None:
-        summary['track_x'] = st.track_out[0]
-        summary['track_x_ref'] = st.track_out[1]
+        extra['track_x'] = st.track_out[0]
+        extra['track_x_ref'] = st.track_out[1]
     if step_seconds is not None:
-        summary['step_seconds'] = step_seconds
+        extra['step_seconds'] = step_seconds
     if freeze_diverged:            # as simulate_batch(freeze_diverged=True): which and when
-        summary['diverged'] = st.status != 0
-        summary['diverged_at'] = np.where(st.status != 0, st.status * st.cfg.dt, np.nan)
+        extra['diverged'] = st.status != 0
+        extra['diverged_at'] = np.where(st.status != 0, st.status * st.cfg.dt, np.nan)
+    summary = RunSummary.from_engine(st.sums, st.peaks, st.counts,
+                                     late_samples=np.count_nonzero(st.tk >= st.late_from),
+                                     samples=st.steps + 1).finalise(**extra)
     log = {}
     if st.record:
         keys = ('x', 'x_ref', 'z', 'omega', 'tau', 'tau_x', 'weight_norms', 'p_hat',
