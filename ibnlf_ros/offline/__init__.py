@@ -1,2 +1,2 @@
-"""Offline runs, no ROS: ``simulate``, the studies (``study``, ``montecarlo``, ``safety``) and
-the compiled engine (``engine``)."""
+"""Offline runs, no ROS: ``simulate``, the studies (``study``, ``montecarlo``, ``safety``) on one
+driver (``driver``, ``draws``, ``summary``, ``progress``) and the compiled engine (``engine``)."""

@@ -12,6 +12,7 @@ output files the studies share.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -29,7 +30,8 @@ from .simulate import simulate_batch
 
 __all__ = ['RunSettings', 'STUDY', 'SAFETY', 'MONTECARLO', 'NOISE_SEED_STRIDE',
            'simulate_chunk', 'run_chunks', 'robot_steps', 'add_limit_argument',
-           'add_noise_argument', 'default_limit', 'command_line', 'write_json', 'write_csv']
+           'add_noise_argument', 'default_limit', 'command_line', 'parser', 'pyplot',
+           'save_figure', 'write_json', 'write_csv']
 
 NOISE_SEED_STRIDE = 1_000_003     # chunk i of seed s: noise seed s * stride + i (study)
 
@@ -111,6 +113,14 @@ def robot_steps(sc: Scenario, runs: int) -> int:
     return runs * (round(sc.duration / PlantConfig(sc.plant).dt) + 1)
 
 
+def parser(prog: str, doc: str) -> argparse.ArgumentParser:
+    """A study's command line: described by its module docstring's first paragraph, the
+    scenario first."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc.split('\n\n')[0])
+    ap.add_argument('scenario', help='paper, tuned, or a path to a scenario YAML')
+    return ap
+
+
 def add_limit_argument(ap, example: str = '') -> None:
     """--limit, as safety and study take it (``example``: appended to the URDF remark)."""
     ap.add_argument('--limit', type=float, default=None,
@@ -146,3 +156,18 @@ def write_csv(path: Path, header, rows) -> None:
         w.writerow(header)
         w.writerows(rows)
 
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display)."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path: Path, dpi: int) -> None:
+    """Lay out, write and close a figure."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)

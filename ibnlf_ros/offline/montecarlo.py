@@ -9,7 +9,6 @@ and DIR/summary.json.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -22,7 +21,7 @@ from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
 from .draws import SIGMA_MIN, sample_initial_states, sample_urdf_configurations
-from .driver import MONTECARLO, simulate_chunk, write_csv, write_json
+from .driver import MONTECARLO, parser, simulate_chunk, write_csv, write_json
 from .progress import sim_time_printer
 from .summary import figures
 
@@ -54,8 +53,7 @@ def run_montecarlo(sc: Scenario, n: int, seed: int = 0, max_payload: float = 0.5
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog='montecarlo', description=__doc__.split('\n\n')[0])
-    ap.add_argument('scenario', help='paper, tuned, or a path to a scenario YAML')
+    ap = parser('montecarlo', __doc__)
     ap.add_argument('--runs', type=int, default=64, help='number of runs N (default 64)')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--max-payload', type=float, default=0.5, help='payload ~ U(0, this) [kg]')

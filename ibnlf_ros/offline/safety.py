@@ -25,7 +25,6 @@ and DIR/figure.png. Exits 4 when a run inside the feasible set left the box.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -38,6 +37,7 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
+from . import driver
 from .draws import (
     DEFAULT_LIMIT,
     FEASIBLE_FRACTION,
@@ -52,17 +52,6 @@ from .draws import (
     sweep_joint,
     with_limits,
 )
-from .driver import (
-    SAFETY,
-    add_limit_argument,
-    add_noise_argument,
-    command_line,
-    default_limit,
-    robot_steps,
-    run_chunks,
-    write_csv,
-    write_json,
-)
 from .progress import ChunkBar
 from .simulate import EXIT_LEFT_THE_BOX
 from .summary import concatenate, figures
@@ -76,9 +65,9 @@ __all__ = ['FEASIBLE_FRACTION', 'GRAVITY_SAMPLES', 'GRAVITY_SAFETY', 'DEFAULT_LI
 def _chunked(sc, draws, batch, label, progress, **faults) -> dict:
     """The drawn runs in chunks of ``batch`` (``driver.SAFETY`` with the faults): their
     summaries as one, and the figure the tables read (rms_z_late)."""
-    settings = dataclasses.replace(SAFETY, chunk=batch, **faults)
-    out = concatenate([log['summary'] for log in run_chunks(sc, draws, settings, label,
-                                                            progress)])
+    settings = dataclasses.replace(driver.SAFETY, chunk=batch, **faults)
+    logs = driver.run_chunks(sc, draws, settings, label, progress)
+    out = concatenate([log['summary'] for log in logs])
     out['rms_z_late'] = figures(out, PlantConfig(sc.plant).dt)['rms_z_late']
     return out
 
@@ -124,12 +113,12 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
                          round(float(res['rms_z_late'][i]), 6),
                          round(float(np.max(res['max_weight_norms'][i])), 4)])
     nj = study[0]['d'].shape[1]
-    write_csv(out / 'runs.csv',
-              ['set', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
-               *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', 'load_ratio',
-               'violations', 'max_abs_x_over_kc', 'peak_shortfall',
-               *[f'peak_tau_{j + 1}' for j in range(nj)], 'rms_z_late', 'max_weight_norm'],
-              rows)
+    driver.write_csv(out / 'runs.csv',
+                     ['set', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
+                      *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', 'load_ratio',
+                      'violations', 'max_abs_x_over_kc', 'peak_shortfall',
+                      *[f'peak_tau_{j + 1}' for j in range(nj)], 'rms_z_late',
+                      'max_weight_norm'], rows)
     draws, res = study
     viol = res['violations']
     summary = dict(meta, **{
@@ -168,15 +157,13 @@ def write_outputs(out: Path, sc: Scenario, study, sweep, meta: dict) -> dict:
                                                                    .max(axis=1)))})
         summary['sweep'] = table
         summary['sweep_joint'] = sweep_joint(sc) + 1
-    write_json(out / 'summary.json', summary)
+    driver.write_json(out / 'summary.json', summary)
     _figure(out / 'figure.png', sc, study, sweep, summary)
     return summary
 
 
 def _figure(path: Path, sc, study, sweep, summary) -> None:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = driver.pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
     draws, res = study
     ax = axes[0]
@@ -215,20 +202,17 @@ def _figure(path: Path, sc, study, sweep, summary) -> None:
                 ha='center', va='center', transform=ax.transAxes)
     fig.suptitle(f'{sc.name} with effort_limit {summary["effort_limit"]}, '
                  f'{summary["duration"]:g} s runs')
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    driver.save_figure(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog='safety', description=__doc__.split('\n\n')[0])
-    ap.add_argument('scenario', help='paper, tuned, or a path to a scenario YAML')
+    ap = driver.parser('safety', __doc__)
     ap.add_argument('--runs', type=int, default=200, help='runs in the feasible set (200)')
     ap.add_argument('--out', type=Path, required=True, help='output directory')
-    add_limit_argument(ap, ', e.g. 87/12 N m on the Panda')
+    driver.add_limit_argument(ap, ', e.g. 87/12 N m on the Panda')
     ap.add_argument('--duration', type=float, default=10.0, help='run length [s] (default 10)')
     ap.add_argument('--seed', type=int, default=0)
-    add_noise_argument(ap)
+    driver.add_noise_argument(ap)
     ap.add_argument('--drop-every', type=int, default=0, help='lose every n-th state (0: off)')
     ap.add_argument('--delay-steps', type=int, default=0, help='state delay in samples')
     ap.add_argument('--sweep-runs', type=int, default=24, help='runs per sweep level (24)')
@@ -249,7 +233,7 @@ def main(argv=None) -> int:
         return 2
     try:
         base = load_scenario(a.scenario)
-        a.limit = default_limit(a.limit, base)
+        a.limit = driver.default_limit(a.limit, base)
         sc = with_limits(base, a.limit, tuple(a.noise), a.duration, a.seed)
         _ = sc.controller_params        # refuse bad limits before simulating
     except (ScenarioError, ValueError) as exc:
@@ -262,19 +246,19 @@ def main(argv=None) -> int:
           f'effort_limit {sc.controller_params.effort_limit.tolist()}', file=sys.stderr)
     bar.total = sc.duration
     study = run_study(sc, a.runs, a.seed, a.batch, bar, **faults)
-    steps = robot_steps(sc, a.runs)
+    steps = driver.robot_steps(sc, a.runs)
     sweep = (None, None)
     if not a.no_sweep:
         ssc = with_limits(base, a.limit, tuple(a.noise), a.sweep_duration, a.seed + 1)
         levels = np.round(np.arange(0.6, 1.21, 0.05), 2)
         bar.total = ssc.duration
         sweep = run_sweep(ssc, levels, a.sweep_runs, a.seed + 1, a.batch, bar, **faults)
-        steps += robot_steps(ssc, levels.size * a.sweep_runs)
+        steps += driver.robot_steps(ssc, levels.size * a.sweep_runs)
     wall = time.perf_counter() - t0
     meta = {'runs': a.runs, 'duration': sc.duration, 'seed': a.seed, 'noise': a.noise,
             'drop_every': a.drop_every, 'delay_steps': a.delay_steps, 'wall_time': wall,
             'robot_steps_per_second': steps / wall,
-            'command': command_line('safety', argv)}
+            'command': driver.command_line('safety', argv)}
     summary = write_outputs(a.out, sc, study, sweep, meta)
     f = summary['feasible']
     print(json.dumps(summary, indent=2))

@@ -66,9 +66,10 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     disturbance (added after the effort limit, as in the plant). Faults, the same for every
     run: ``drop_every`` > 0 loses every n-th state (the command is held, the next sample sees a
     doubled dt); ``delay_steps`` gives the controller the state of that many samples before.
-    Whatever ``record``, ``log['summary']`` holds per-run reductions over the whole run:
-    violation counts (N,), and (N, 3) peaks of |x|/kc, |tau| and the shortfall, sums of
-    squares of z and tau, max |z|, the samples the law asked for more than the limits.
+    Whatever ``record``, ``log['summary']`` holds per-run reductions over the whole run
+    (``summary.RunSummary``): violation counts (N,), and (N, 3) peaks of |x|/kc, |tau| and the
+    shortfall, sums of squares of z and tau, max |z|, the samples the law asked for more than
+    the limits; ``summary.figures`` turns them into RMS figures.
     ``law`` is one of ``ibnlf_ros.core.baselines.LAWS`` (``pd`` and ``ctc`` get the true
     model, per-run payloads included). ``track`` = i keeps x and x_ref of run i in the summary
     (``track_x``, ``track_x_ref``, (K, 3)); ``timing`` keeps the wall time of each control

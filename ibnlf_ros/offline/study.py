@@ -25,11 +25,14 @@ engine (``--compiled``) is RRP only and is refused for it.
 Writes DIR/table.md, DIR/summary.json, DIR/runs.csv (one row per law and run) and
 DIR/figure.png (boxplots of RMS |z| and of the minimum barrier margin, the violation rate per
 law, and run 0 of every law overlaid).
+
+The draws are ``draws.draw_feasible``; a chunk runs through ``driver.simulate_chunk`` with
+``StudySpec.settings(law)`` and is reduced by ``summary.figures``; this module holds the
+spec, the resumable chunk store, the Dask engine and the table.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -46,19 +49,8 @@ from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
+from . import driver
 from .draws import draw_feasible, is_rrp, with_limits
-from .driver import (
-    STUDY,
-    RunSettings,
-    add_limit_argument,
-    add_noise_argument,
-    command_line,
-    default_limit,
-    robot_steps,
-    simulate_chunk,
-    write_csv,
-    write_json,
-)
 from .progress import ProgressBar
 from .summary import FIGURES, figures
 
@@ -108,10 +100,11 @@ class StudySpec:
     def chunks(self) -> int:
         return math.ceil(self.runs / self.chunk)
 
-    def settings(self, law: str) -> RunSettings:
+    def settings(self, law: str) -> driver.RunSettings:
         """How a chunk of this study runs under ``law`` (``driver.STUDY``, this spec's chunk,
         noise seeded per chunk by the seed, the compiled engine for iblf if asked)."""
-        return dataclasses.replace(STUDY, chunk=self.chunk, law=law, noise_seed=self.seed,
+        return dataclasses.replace(driver.STUDY, chunk=self.chunk, law=law,
+                                   noise_seed=self.seed,
                                    compiled=self.compiled and law == 'iblf')
 
     def key(self) -> dict:
@@ -192,7 +185,7 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
     draws = _draws(spec, sc)
     settings = spec.settings(law)
     sl = settings.runs_of(index, spec.runs)
-    log = simulate_chunk(sc, draws, settings, index, progress)
+    log = driver.simulate_chunk(sc, draws, settings, index, progress)
     s = log['summary']
     out = figures(s, PlantConfig(sc.plant).dt)
     out.update({
@@ -230,7 +223,7 @@ def _check_manifest(out: Path, spec: StudySpec) -> None:
             raise ValueError(f'{out} holds a study with other settings (was, now): {diff}; '
                              'use another --out or the same settings to resume')
     else:
-        write_json(man, spec.key())
+        driver.write_json(man, spec.key())
 
 
 def run_study(spec: StudySpec, laws, out: Path, engine: str = 'local', address=None,
@@ -367,16 +360,16 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict
     draws = _draws(spec, sc)
     table = summarise(results)
     nj = draws['d'].shape[1]
-    write_csv(out / 'runs.csv',
-              ['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
-               *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', *RUN_KEYS],
-              ([law, i, draws['kind'][i], *draws['x0'][i].tolist(), float(draws['payload'][i]),
-                *draws['d'][i].tolist(), float(draws['t_on'][i]), float(draws['t_off'][i]),
-                *[r[k][i].item() for k in RUN_KEYS]]
-               for law, r in results.items() for i in range(spec.runs)))
+    header = ['law', 'run', 'kind', 'x0_1', 'x0_2', 'x0_3', 'payload',
+              *[f'd_{j + 1}' for j in range(nj)], 't_on', 't_off', *RUN_KEYS]
+    rows = ([law, i, draws['kind'][i], *draws['x0'][i].tolist(), float(draws['payload'][i]),
+             *draws['d'][i].tolist(), float(draws['t_on'][i]), float(draws['t_off'][i]),
+             *[r[k][i].item() for k in RUN_KEYS]]
+            for law, r in results.items() for i in range(spec.runs))
+    driver.write_csv(out / 'runs.csv', header, rows)
     summary = dict(meta, scenario=sc.name, spec=spec.key(), duration=sc.duration,
                    effort_limit=sc.controller_params.effort_limit.tolist(), laws=table)
-    write_json(out / 'summary.json', summary)
+    driver.write_json(out / 'summary.json', summary)
     head = (f'{sc.name}, {spec.runs} runs of {sc.duration:g} s, reference {spec.reference}, '
             f'effort_limit {sc.controller_params.effort_limit.tolist()}, seed {spec.seed}\n\n')
     (out / 'table.md').write_text(head + table_markdown(table))
@@ -385,9 +378,7 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict
 
 
 def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dict) -> None:
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
+    plt = driver.pyplot()
     laws = list(results)
     fig = plt.figure(figsize=(13, 8.5))
     gs = fig.add_gridspec(2, 6)
@@ -439,14 +430,11 @@ def _figure(path: Path, sc: Scenario, spec: StudySpec, results: dict, table: dic
     lim_s = f'{lim[0]:g}' if np.all(lim == lim[0]) else '/'.join(f'{v:g}' for v in lim)
     fig.suptitle(f'{sc.name}: {spec.runs} runs × {sc.duration:g} s, reference '
                  f'{spec.reference}, effort_limit {lim_s}, same draws for every law')
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    driver.save_figure(fig, path, dpi=100)
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog='study', description=__doc__.split('\n\n')[0])
-    ap.add_argument('scenario', help='paper, tuned, or a path to a scenario YAML')
+    ap = driver.parser('study', __doc__)
     ap.add_argument('--laws', default=','.join(LAWS),
                     help=f'comma-separated, of {",".join(LAWS)} (default all)')
     ap.add_argument('--runs', type=int, default=100, help='Monte Carlo runs (default 100)')
@@ -454,8 +442,8 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--chunk', type=int, default=100, help='runs simulated together (100)')
     ap.add_argument('--duration', type=float, default=None, help='run length [s]')
-    add_limit_argument(ap)
-    add_noise_argument(ap)
+    driver.add_limit_argument(ap)
+    driver.add_noise_argument(ap)
     ap.add_argument('--reference', default='scenario', choices=REFERENCES)
     ap.add_argument('--engine', default='local', choices=ENGINES,
                     help='local (default, in this process) or dask (one task per chunk)')
@@ -476,7 +464,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     try:
-        a.limit = default_limit(a.limit, a.scenario)
+        a.limit = driver.default_limit(a.limit, a.scenario)
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
                          tuple(a.noise), a.reference,
                          bool(a.compiled or a.compiled_engine))
@@ -493,10 +481,10 @@ def main(argv=None) -> int:
         print(f'study: {exc}', file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
-    steps = robot_steps(sc, res['computed'] * spec.chunk)
+    steps = driver.robot_steps(sc, res['computed'] * spec.chunk)
     meta = {'wall_time': wall, 'chunks_computed': res['computed'],
             'robot_steps_per_second': steps / wall if res['computed'] else None,
-            'command': command_line('study', argv)}
+            'command': driver.command_line('study', argv)}
     write_outputs(a.out, spec, res['results'], meta)
     print((a.out / 'table.md').read_text())
     print(f'study: wrote {a.out}/table.md, summary.json, runs.csv, figure.png '

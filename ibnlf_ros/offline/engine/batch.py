@@ -9,7 +9,8 @@ ctypes, and splits the robots over threads.
 
 This module holds the parameter packing (``prepare``), the noise drawn in numpy from the
 plant's generator, in blocks, in the order the numpy path draws it (``run``), and the log and
-summary of ``simulate_batch`` (``finish``). The numpy path stays the readable reference;
+summary of ``simulate_batch`` (``finish``; the summary through ``RunSummary.from_engine``, the
+same keys as the numpy path's accumulator). The numpy path stays the readable reference;
 ``test/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and ``tuned`` scenarios
 and on runs where the safety filter of ``saturation`` acts.
 
