@@ -362,11 +362,11 @@ def bench_fast(quick: bool) -> dict:
     numpy_rate = steps / numpy_s
     per_block = log['summary']['step_seconds'] / n         # one robot-step, per block
     from ibnlf_ros.core.rbf import RBFNetwork
-    from ibnlf_ros.offline.engine.batch import _factor
+    from ibnlf_ros.offline.engine.batch import factor_centres
     rbf = RBFNetwork(tuned.controller_params.nn)
     layout = rbf.layout()
     kidx = np.flatnonzero(layout.scale != 0.0)
-    use, _, _, counts = _factor(layout.centres, kidx)
+    use, _, _, counts = factor_centres(layout.centres, kidx)
     nodes = tuned.controller_params.nn.nodes
     flops, nbytes = _step_cost(nodes, int(counts.sum()) if use else nodes,
                                kidx.size if use else 2 * kidx.size + 3, 4)

@@ -5,5 +5,6 @@
 - ``ibnlf_ros.params``: one schema per node, and the ROS declarations derived from it;
 - ``ibnlf_ros.bag``: MCAP bags: writing, reading, recovery, and the ``record`` node;
 - ``ibnlf_ros.analysis``: bags to metrics, figures and tables;
+- ``ibnlf_ros.offline``: offline runs without ROS (simulate, the studies, the C engine);
 - ``ibnlf_ros.demo``, ``ibnlf_ros.scenario``: the end-to-end run and the scenario loader.
 """

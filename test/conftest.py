@@ -1,10 +1,11 @@
 """Shared fixtures. DDS stays on loopback in every test (docs/ros-install.md).
 
 The rooms: ``test/unit`` (no ROS, mirrors the package; ``pytest test/unit`` in under a
-minute), ``test/offline`` (closed-loop runs and studies, no ROS), ``test/ros`` (real rclpy
-nodes over DDS on localhost) and ``test/e2e`` (whole runs through the installed nodes and
-commands). Every test of ``test/unit`` and ``test/offline`` is marked ``numeric``: those are
-the tests ``.ci/run`` runs again under ``NPY_DISABLE_CPU_FEATURES`` (test/unit/test_cpu.py).
+minute), ``test/integration`` (closed-loop runs, studies, whole bags and the offline
+commands; no ROS), ``test/ros`` (real rclpy nodes over DDS on localhost) and ``test/e2e``
+(whole runs through the installed nodes and commands). Every test of ``test/unit`` and
+``test/integration`` is marked ``numeric``: those are the tests ``.ci/run`` runs again under
+``NPY_DISABLE_CPU_FEATURES`` (test/unit/test_cpu.py).
 """
 
 import os
@@ -84,12 +85,12 @@ def demo_bag(tmp_path_factory):
     return tmp / 'run' / 'bag'
 
 
-NUMERIC_ROOMS = ('unit', 'offline')
+NUMERIC_ROOMS = ('unit', 'integration')
 
 
 def pytest_collection_modifyitems(config, items):
-    """``numeric``: every test of test/unit and test/offline (floating-point results compared
-    with tolerances, not ROS)."""
+    """``numeric``: every test of test/unit and test/integration (floating-point results
+    compared with tolerances, no ROS)."""
     for item in items:
         rel = Path(str(item.path)).resolve().relative_to(ROOT / 'test')
         if rel.parts and rel.parts[0] in NUMERIC_ROOMS:

@@ -50,6 +50,7 @@ from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 from ..summary import RunSummary
 
 __all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
+           'factor_centres',
            'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
 
 BLOCK = 500           # samples per compiled call (noise drawn and progress shown per block)
@@ -74,7 +75,7 @@ def available(engine: str = 'c') -> bool:
     return clib.available()
 
 
-def _factor(ck: np.ndarray, kidx: np.ndarray):
+def factor_centres(ck: np.ndarray, kidx: np.ndarray):
     """The centres as distinct values per input: (use, idx (l, M), values (M, V), counts (M,)).
 
     ``use`` when that needs fewer exps per sample than one per node (grid and literal layouts).
@@ -149,7 +150,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
     layout = rbf.layout()
     ck, ck2 = layout.centres, layout.centres_sq
     kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count at all
-    factored, fidx, fval, fcount = _factor(ck, kidx)
+    factored, fidx, fval, fcount = factor_centres(ck, kidx)
     nodes = p.nn.nodes
     net = clib.RbfLayout.of(nodes=nodes, centres=ck, centres_sq=ck2, kidx=kidx, nk=kidx.size,
                             factored=int(factored), fidx=fidx, fcols=fidx.shape[1], fval=fval,

@@ -67,7 +67,7 @@ typedef struct {
 } PlantParams;
 
 /* The network's constant layout (RBFNetwork.layout(), and its factored form:
- * ibnlf_ros.offline.engine.batch._factor) */
+ * ibnlf_ros.offline.engine.batch.factor_centres) */
 typedef struct {
     i64 nodes;
     const double *centres;      /* (nodes, 12) the scaled centres */
