@@ -1,4 +1,4 @@
-"""fastpath's two uses of rclpy internals (a wait set over chosen subscriptions, taking a
+"""hotpath's two uses of rclpy internals (a wait set over chosen subscriptions, taking a
 message with its info) and its public contract: the executor never runs a direct
 subscription, the loop does, in its own thread. This test fails when rclpy changes them."""
 
@@ -9,14 +9,14 @@ import pytest
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Int64
 
-from ibnlf_ros.nodes import fastpath
+from ibnlf_ros.nodes import hotpath
 
 pytestmark = pytest.mark.ros
 
 
 @pytest.fixture
 def node(ros):
-    n = ros.node.__class__('fastpath_test', context=ros.context)
+    n = ros.node.__class__('hotpath_test', context=ros.context)
     try:
         yield n
     finally:
@@ -26,10 +26,10 @@ def node(ros):
 def test_internals_wait_and_take_with_message_info(ros, node):
     got = []
     ex = SingleThreadedExecutor(context=ros.context)
-    loop = fastpath.DirectLoop(node, ex)
-    sub = loop.subscribe(Int64, '/fastpath_test', lambda m, info: got.append((m, info)), 10,
+    loop = hotpath.DirectLoop(node, ex)
+    sub = loop.subscribe(Int64, '/hotpath_test', lambda m, info: got.append((m, info)), 10,
                          with_info=True)
-    pub = node.create_publisher(Int64, '/fastpath_test', 10)
+    pub = node.create_publisher(Int64, '/hotpath_test', 10)
     end = time.monotonic() + 10
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         time.sleep(0.01)
@@ -41,8 +41,8 @@ def test_internals_wait_and_take_with_message_info(ros, node):
     assert [m.data for m, _ in got] == [0, 1, 2]
     seq = [info['publication_sequence_number'] for _, info in got]
     assert seq == sorted(seq) and len(set(seq)) == 3
-    assert fastpath._take(sub) is None                 # drained
-    ready = fastpath._wait_set([sub], [], ros.context, 1_000_000)
+    assert hotpath._take(sub) is None                 # drained
+    ready = hotpath._wait_set([sub], [], ros.context, 1_000_000)
     assert ready == []                                 # nothing queued: nothing ready
     loop.destroy()
     ex.shutdown()
@@ -51,11 +51,11 @@ def test_internals_wait_and_take_with_message_info(ros, node):
 def test_the_executor_never_runs_a_direct_subscription(ros, node):
     ran_in = []
     ex = SingleThreadedExecutor(context=ros.context)
-    loop = fastpath.DirectLoop(node, ex)
-    loop.subscribe(Int64, '/fastpath_direct', lambda m: ran_in.append(
+    loop = hotpath.DirectLoop(node, ex)
+    loop.subscribe(Int64, '/hotpath_direct', lambda m: ran_in.append(
         threading.current_thread().name), 10)
     ex.add_node(node)
-    pub = node.create_publisher(Int64, '/fastpath_direct', 10)
+    pub = node.create_publisher(Int64, '/hotpath_direct', 10)
     end = time.monotonic() + 10
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         ex.spin_once(timeout_sec=0.01)
