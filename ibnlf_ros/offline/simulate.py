@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -207,14 +208,20 @@ def choose_engine(sc: Scenario, engine: str = 'auto') -> tuple[str, str]:
         return 'c', 'c (the compiled engine; --engine numba is the removed engine\'s name)'
     if engine == 'c':
         return 'c', 'c (the compiled engine), as asked'
-    from .engine import batch
+    from .engine import batch, clib
     why = batch.unsupported(sc)
     if why is not None:
         return 'numpy', f'numpy, because {why}'
     if not batch.available('c'):
-        from .engine.clib import compiler
-        return 'numpy', (f'numpy, because the C engine is not built and no C compiler '
-                         f'({compiler()!r}, or gcc) is on PATH')
+        cc = clib.compiler()
+        looked = ("'cc' or 'gcc' on PATH" if cc == 'cc' else
+                  f"${'IBNLF_CC' if os.environ.get('IBNLF_CC') else 'CC'}={cc!r}")
+        return 'numpy', (f'numpy, because the C engine is not built and no C compiler was '
+                         f'found ({looked})')
+    try:                # build (or load) it now: a failed build falls back, as promised
+        clib.library()
+    except (clib.CompileError, clib.CompilerNotFoundError, clib.LayoutError, OSError) as exc:
+        return 'numpy', f'numpy, because the C engine could not be built or loaded: {exc}'
     return 'c', 'c (the compiled engine; --engine numpy runs the numpy reference)'
 
 
@@ -300,6 +307,13 @@ def main(argv=None) -> int:
         return 2
     print(f'simulate: scenario {sc.name} ({sc.path}), {sc.duration:g} s', file=sys.stderr)
     engine, why = choose_engine(sc, a.engine)
+    if a.engine in ('c', 'numba'):
+        from .engine.batch import unsupported
+        why_not = unsupported(sc)
+        if why_not is not None:            # refused before claiming it runs
+            print(f'simulate: --engine {a.engine}: {why_not}; --engine numpy (or auto) runs '
+                  f'this scenario', file=sys.stderr)
+            return 2
     print(f'simulate: engine {why}', file=sys.stderr)
     t0 = time.perf_counter()
     try:

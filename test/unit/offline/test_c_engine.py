@@ -255,4 +255,18 @@ def test_auto_falls_back_on_numpy_and_says_why(paper, tmp_path, monkeypatch):
     monkeypatch.setattr(cengine, '_LIB', None)
     engine, why = choose_engine(paper)
     assert engine == 'numpy' and 'no C compiler' in why and 'no-such-cc' in why
+    # a compiler, but the library cannot be built (an unwritable cache, a failing compiler):
+    # numpy too, with the build's error, instead of stopping with it
+    blocker = tmp_path / 'a-file'
+    blocker.write_text('')
+    monkeypatch.delenv('IBNLF_CC')
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(blocker / 'cache'))
+    monkeypatch.setattr(cengine, '_LIB', None)
+    engine, why = choose_engine(paper)
+    assert engine == 'numpy' and 'could not be built' in why and 'is not writable' in why
+    monkeypatch.setenv('IBNLF_CACHE_DIR', str(tmp_path / 'cache'))
+    monkeypatch.setenv('IBNLF_CC', 'false')
+    monkeypatch.setattr(cengine, '_LIB', None)
+    engine, why = choose_engine(paper)
+    assert engine == 'numpy' and 'exited with status 1' in why
     monkeypatch.setattr(cengine, '_LIB', None)
