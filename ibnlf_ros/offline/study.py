@@ -152,6 +152,12 @@ def study_scenario(spec: StudySpec) -> Scenario:
     sc = with_limits(base, spec.limit, spec.noise, spec.duration or base.duration, spec.seed)
     sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, sc.plant,
                   _reference(sc, spec.reference))
+    if spec.compiled:
+        from .engine.batch import unsupported
+        why = unsupported(sc)
+        if why is not None:     # refused here, not by the first chunk with a traceback
+            raise ScenarioError(f'--compiled: {why} (scenario {base.name}): run without '
+                                f'--compiled')
     from ibnlf_ros.core.reference import check_inside
     check_inside(sc.make_reference(), sc.controller_params.kc, 0.0, sc.duration,
                  sc.controller_params.box_center)
@@ -243,6 +249,8 @@ def run_study(spec: StudySpec, laws, out: Path, engine: str = 'local', address=N
     if bar:
         bar.done = len(laws) * spec.chunks - len(todo)
         bar.draw()
+        if not todo:                 # all resumed: no finish_chunk will end the line
+            stream.write('\n')
     if engine == 'local':
         for law, i in todo:
             cb = bar.chunk(f'{law} runs {i * spec.chunk + 1}-'
@@ -475,10 +483,17 @@ def main(argv=None) -> int:
     print(f'study: {sc.name}, laws {",".join(laws)}, {a.runs} runs of {sc.duration:g} s in '
           f'{spec.chunks} chunk(s) each, reference {a.reference}', file=sys.stderr)
     t0 = time.perf_counter()
+    build_errors = ()
+    if spec.compiled:
+        from .engine import clib
+        build_errors = (clib.CompilerNotFoundError, clib.CompileError, clib.LayoutError)
     try:
         res = run_study(spec, laws, a.out, a.engine, a.address, stream=sys.stderr)
     except ValueError as exc:
         print(f'study: {exc}', file=sys.stderr)
+        return 2
+    except build_errors as exc:         # --compiled without a usable C engine
+        print(f'\nstudy: --compiled: {exc}', file=sys.stderr)
         return 2
     wall = time.perf_counter() - t0
     steps = driver.robot_steps(sc, res['computed'] * spec.chunk)

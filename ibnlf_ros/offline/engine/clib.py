@@ -206,7 +206,8 @@ def _find_compiler() -> str:
         raise CompilerNotFoundError(
             f'--engine c needs a C compiler: {cc!r} ({how}) was not found on PATH; expected an '
             f'executable C compiler such as cc or gcc (Debian: apt-get install gcc), or '
-            f'IBNLF_CC=/path/to/compiler; or --engine numpy, which needs none.')
+            f'IBNLF_CC=/path/to/compiler; or the numpy path, which needs none (simulate '
+            f'--engine numpy, study without --compiled).')
     return path
 
 

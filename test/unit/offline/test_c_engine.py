@@ -270,3 +270,23 @@ def test_auto_falls_back_on_numpy_and_says_why(paper, tmp_path, monkeypatch):
     engine, why = choose_engine(paper)
     assert engine == 'numpy' and 'exited with status 1' in why
     monkeypatch.setattr(cengine, '_LIB', None)
+
+
+def test_study_refuses_up_front_what_the_compiled_engine_cannot_run(paper, tmp_path):
+    """--compiled on a box off the origin or a payload step: a ScenarioError naming why
+    (the command prints it and exits 2), not a NotImplementedError from the first chunk."""
+    from ibnlf_ros.core.errors import ScenarioError
+    from ibnlf_ros.offline.study import StudySpec, study_scenario
+    text = paper.path.read_text()
+    cases = {'centred at the origin': text.replace(
+                 '    nn:\n', '    box_center: [0.0, 0.05, 0.0]\n    nn:\n', 1),
+             'no payload step': text.replace(
+                 '    substeps: 4', '    payload_step_time: 0.5\n    payload_step_mass: 0.2\n'
+                 '    substeps: 4', 1)}
+    for why, yaml in cases.items():
+        assert yaml != text
+        path = tmp_path / f'{len(why)}.yaml'
+        path.write_text(yaml)
+        study_scenario(StudySpec(str(path), 1, duration=0.05))       # numpy: fine
+        with pytest.raises(ScenarioError, match=f'--compiled: .*{why}.* without --compiled'):
+            study_scenario(StudySpec(str(path), 1, duration=0.05, compiled=True))
