@@ -36,7 +36,7 @@ from sim_plant.config import PlantConfig
 __all__ = ['SIGMA_MIN', 'FEASIBLE_FRACTION', 'GRAVITY_SAMPLES', 'GRAVITY_SAFETY',
            'DEFAULT_LIMIT', 'sample_initial_states', 'sample_urdf_configurations', 'is_rrp',
            'gravity_samples', 'gravity_bound', 'disturbance_bound', 'with_limits',
-           'draw_feasible', 'step_disturbance', 'sweep_joint', 'draw_sweep']
+           'draw_feasible', 'step_disturbance', 'sweep_joint', 'draw_sweep', 'SWEEP_ONSET']
 
 SIGMA_MIN = 0.05          # [m/rad] smallest singular value of J a URDF draw must have
 LIMIT_MARGIN = 0.05       # [rad or m] a URDF draw stays this far inside each joint limit
@@ -230,7 +230,9 @@ def draw_feasible(sc: Scenario, n: int, seed: int = 0, max_payload: float = 1.0)
     bound = disturbance_bound(sc, payload)
     d = bound * rng.uniform(-1.0, 1.0, bound.shape)
     step = rng.uniform(size=n) < 0.5
-    T = sc.duration
+    # step times as for a run of at least 1 s (they are drawn in [0.5, 0.6 T] s): a shorter
+    # run may end before its step, but is not refused (numpy raises for 0.6 T < 0.5 s)
+    T = max(sc.duration, 1.0)
     t_on = np.where(step, rng.uniform(0.5, 0.6 * T, n), 0.0)
     goes_off = step & (rng.uniform(size=n) < 0.5)
     t_off = np.where(goes_off, t_on + rng.uniform(0.1 * T, 0.4 * T, n), np.inf)
@@ -255,6 +257,9 @@ def sweep_joint(sc: Scenario) -> int:
     return int(np.argmax(gravity_bound(sc, np.zeros(1))[0] / lim))
 
 
+SWEEP_ONSET = 1.0          # [s] the sweep's disturbance starts here
+
+
 def draw_sweep(sc: Scenario, levels, runs_per_level: int, seed: int = 1) -> dict:
     """The sweep's draws: constant d_j from t = 1 s at load ratios (|d_j| + max |G_j|) / L_j
     = levels, ``runs_per_level`` runs each, on the joint of ``sweep_joint``: outward d_3 for
@@ -271,7 +276,7 @@ def draw_sweep(sc: Scenario, levels, runs_per_level: int, seed: int = 1) -> dict
         # along gravity at the start: the joint then holds |G_j| + |d_j|
         g = PlantConfig(sc.plant).make_dynamics(0.0, payload).gravity(q0)[:, j]
         d[:, j] *= np.where(g > 0.0, -1.0, 1.0)
-    draws = {'q0': q0, 'x0': x0, 'payload': payload, 'd': d, 't_on': np.full(n, 1.0),
+    draws = {'q0': q0, 'x0': x0, 'payload': payload, 'd': d, 't_on': np.full(n, SWEEP_ONSET),
              't_off': np.full(n, np.inf), 'kind': np.full(n, 'sweep'), 'level': level,
              'bound': disturbance_bound(sc, payload)}
     return draws

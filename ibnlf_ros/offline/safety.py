@@ -43,6 +43,7 @@ from .draws import (
     FEASIBLE_FRACTION,
     GRAVITY_SAFETY,
     GRAVITY_SAMPLES,
+    SWEEP_ONSET,
     disturbance_bound,
     draw_feasible,
     draw_sweep,
@@ -220,13 +221,18 @@ def main(argv=None) -> int:
     ap.add_argument('--no-sweep', action='store_true', help='skip the sweep beyond the bound')
     ap.add_argument('--batch', type=int, default=250, help='runs simulated together (250)')
     a = ap.parse_args(argv)
-    for name in ('runs', 'batch'):
+    for name in ('runs', 'batch') + (() if a.no_sweep else ('sweep_runs',)):
         if getattr(a, name) < 1:
-            print(f'safety: --{name} must be >= 1, got {getattr(a, name)}', file=sys.stderr)
+            print(f'safety: --{name.replace("_", "-")} must be >= 1, got {getattr(a, name)}',
+                  file=sys.stderr)
             return 2
     if not ((a.limit is None or a.limit > 0.0) and a.duration > 0.0 and a.sweep_duration > 0.0):
         print(f'safety: --limit, --duration and --sweep-duration must be > 0, got '
               f'{a.limit}, {a.duration}, {a.sweep_duration}', file=sys.stderr)
+        return 2
+    if not a.no_sweep and a.sweep_duration <= SWEEP_ONSET:
+        print(f'safety: --sweep-duration must be > {SWEEP_ONSET:g} s, the time the sweep\'s '
+              f'disturbance starts, got {a.sweep_duration:g} (or --no-sweep)', file=sys.stderr)
         return 2
     if a.drop_every < 0 or a.delay_steps < 0 or min(a.noise) < 0.0:
         print('safety: --drop-every, --delay-steps and --noise must be >= 0', file=sys.stderr)

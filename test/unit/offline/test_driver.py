@@ -198,3 +198,23 @@ def test_no_private_name_is_imported_across_the_offline_modules():
                 bad += [f'{path.name}: {a.name}' for a in node.names if a.name.startswith('_')]
     assert not bad, bad
     assert summary.__doc__.splitlines()[0] and driver.__doc__.splitlines()[0]
+
+
+def test_short_safety_runs_draw_as_a_1_s_run_and_a_sweep_needs_its_onset(limited, tmp_path):
+    """draw_feasible draws step times in [0.5, 0.6 T] s: for T < 1 s as for T = 1 s (numpy
+    refused 0.6 T < 0.5 s with a traceback); the sweep's disturbance starts at 1 s, so a
+    sweep no longer than that is refused by name before anything runs."""
+    from ibnlf_ros.offline import safety
+    a, b = draw_feasible(limited, 3, seed=4), draw_feasible(limited.with_duration(1.0), 3, seed=4)
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    err = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr('sys.stderr', err)
+        assert safety.main(['tuned', '--duration', '0.3', '--sweep-duration', '0.5',
+                            '--out', str(tmp_path / 's')]) == 2
+        assert safety.main(['tuned', '--sweep-runs', '0', '--out', str(tmp_path / 's')]) == 2
+    assert "--sweep-duration must be > 1 s, the time the sweep's disturbance starts, got 0.5" \
+        in err.getvalue()
+    assert '--sweep-runs must be >= 1, got 0' in err.getvalue()
+    assert not (tmp_path / 's').exists()
