@@ -56,12 +56,17 @@ def main(argv=None) -> int:
     ap = parser('montecarlo', __doc__)
     ap.add_argument('--runs', type=int, default=64, help='number of runs N (default 64)')
     ap.add_argument('--seed', type=int, default=0)
-    ap.add_argument('--max-payload', type=float, default=0.5, help='payload ~ U(0, this) [kg]')
+    ap.add_argument('--max-payload', type=float, default=0.5,
+                    help='payload ~ U(0, this) [kg] (default 0.5)')
     ap.add_argument('--duration', type=float, default=None)
     ap.add_argument('--out', type=Path, required=True)
     a = ap.parse_args(argv)
     if a.runs < 1:
         print(f'montecarlo: --runs must be >= 1, got {a.runs}', file=sys.stderr)
+        return 2
+    if not a.max_payload >= 0.0:        # U(0, negative) is numpy's traceback otherwise
+        print(f'montecarlo: --max-payload must be >= 0 kg, got {a.max_payload}',
+              file=sys.stderr)
         return 2
     try:
         sc = load_scenario(a.scenario, a.duration)
