@@ -1,11 +1,12 @@
 """Every node's parameters in one place: one schema per node, and what derives from it.
 
-- ``spec``: ``ParamSpec`` and the pure machinery (validation, defaults YAML, README tables);
+- ``spec``: ``ParamSpec`` and the pure machinery (validation, defaults YAML, the tables of
+  docs/parameters.md);
 - ``controller``, ``reference``, ``plant``: the schema of each node;
 - ``ros``: declaring a schema on an rclpy node, with descriptors and whole-set validation.
 
-``python -m ibnlf_ros.params [--markdown] [NODE]`` prints a node's defaults file (or the
-README table); a test keeps config/ and the README in sync with the schemas.
+``python -m ibnlf_ros.params [--markdown] [NODE]`` prints a node's defaults file (or its
+table of docs/parameters.md); a test keeps config/ and docs/ in sync with the schemas.
 """
 
 from __future__ import annotations
@@ -27,9 +28,15 @@ def schemas() -> dict:
 
 
 def main(argv=None) -> int:
-    """``python -m ibnlf_ros.params [--markdown] [NODE]``: defaults YAML or README table."""
+    """``python -m ibnlf_ros.params [--markdown] [NODE]``: defaults YAML or the table of
+    docs/parameters.md."""
     argv = sys.argv[1:] if argv is None else argv
     names = [a for a in argv if not a.startswith('--')] or [CONTROLLER_NODE]
+    bad = [n for n in names if n not in schemas()]
+    if bad:
+        print(f'params: unknown node {bad[0]!r}: expected one of {list(schemas())}',
+              file=sys.stderr)
+        return 2
     for name in names:
         schema = schemas()[name]
         sys.stdout.write(to_markdown(schema) if '--markdown' in argv else to_yaml(schema, name))

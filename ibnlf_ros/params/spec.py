@@ -1,8 +1,8 @@
 """One schema per node: each parameter's type, default, description, bounds, read_only.
 
 Everything else derives from it: the ROS declarations (``ibnlf_ros.params.ros``), the
-validation of a whole set (``validate``), the defaults YAML (``to_yaml``) and the README
-table (``to_markdown``). Pure Python, no ROS.
+validation of a whole set (``validate``), the defaults YAML (``to_yaml``) and the table of
+docs/parameters.md (``to_markdown``). Pure Python, no ROS.
 """
 
 from __future__ import annotations
