@@ -65,7 +65,7 @@ def test_a_seeded_monte_carlo_inside_the_feasible_set_never_leaves_the_box(tuned
 def test_safety_command_writes_runs_summary_and_figure(tmp_path):
     out = tmp_path / 'study'
     res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.safety', 'tuned', '--runs', '6',
-                          '--duration', '1.5', '--sweep-runs', '1', '--sweep-duration', '1.0',
+                          '--duration', '1.5', '--sweep-runs', '1', '--sweep-duration', '1.2',
                           '--out', str(out)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     assert '%' in res.stderr and 'feasible set' in res.stderr            # progress bar
