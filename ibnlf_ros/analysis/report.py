@@ -179,6 +179,7 @@ def write_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
     fig.subplots_adjust(left=0.055, right=0.99, top=0.935 if title else 0.965, bottom=0.05,
                         hspace=0.32, wspace=0.22)
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    # zlib level 1: a fifth of the encoding time of the default 6, a file about 10 % larger
+    fig.savefig(path, dpi=110, pil_kwargs={'compress_level': 1})
     plt.close(fig)
     return path
