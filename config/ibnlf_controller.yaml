@@ -51,6 +51,22 @@ ibnlf_controller:
       grid_inputs: [0, 1, 2]
       # Seed of the random and halton layouts (read-only)
       seed: 0
+      # What S(Z) is: rbf, the paper's Gaussian RBF network (the nn.nodes .. nn.seed above); structured, a lattice over the position times the factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below) (read-only)
+      basis: 'rbf'
+      # structured: lattice nodes per position axis (x1, x2, x3) (read-only)
+      lattice: [3, 9, 9]
+      # structured: lower corner of the lattice, in box coordinates x - box_center [m] (read-only)
+      lattice_low: [-1.0, -1.0, -1.0]
+      # structured: upper corner of the lattice [m] (read-only)
+      lattice_high: [1.0, 1.0, 1.0]
+      # structured: standard deviation of the lattice Gaussians, in lattice spacings (read-only)
+      lattice_width: 1.0
+      # structured: v_s, dx / v_s and dx alpha^T / v_s^2 are the velocity factors [m/s] (read-only)
+      velocity_scale: 1.0
+      # structured: a_s, dalpha / a_s is the inertia factor [m/s^2] (read-only)
+      acceleration_scale: 10.0
+      # structured: eps_f of the Coulomb factors tanh(dq_j / eps_f), one per joint [rad/s or m/s] (read-only)
+      friction_width: 0.02
     # Joint names, matched by name in /joint_states; the order of q and of the command. rrp: three names for (q1, q2, q3); urdf: the URDF joints the controller drives (every other joint is locked at its neutral position), or empty for the chain from base_frame to tip_frame (read-only)
     joints: ['joint1', 'joint2', 'joint3']
     # Kinematic model: rrp, the paper's arm; urdf, any serial arm from robot_description (Pinocchio) (read-only)

@@ -56,7 +56,7 @@ from .controller import (
 )
 from .errors import NonFiniteInputError, ParameterError, ReferenceError_, ShapeError
 from .kinematics import RRPKinematics
-from .rbf import RBFNetwork
+from .rbf import make_basis
 
 __all__ = ['LAWS', 'MODEL_FREE_LAWS', 'MODEL_LAWS', 'make_law', 'AdaptiveNNLaw', 'TaskPD',
            'ComputedTorque', 'quadratic_terms', 'log_barrier_terms', 'log_barrier_value']
@@ -176,16 +176,16 @@ class AdaptiveNNLaw:
         self.batch = batch
         self.barrier = barrier
         self._terms = _TERMS[barrier]
-        self.rbf = RBFNetwork(params.nn)
-        self.state = AdaptiveState(params, batch)
+        self.rbf = make_basis(params.nn, self.n_joints)
+        self.state = AdaptiveState(params, batch, self.rbf.size)
         self.limit = _limits(params, self.n_joints)
         self.frozen = False
 
     def set_params(self, params: ControllerParams) -> None:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
         if params.nn != self.params.nn:
-            self.rbf = RBFNetwork(params.nn)
-            self.state = AdaptiveState(params, self.batch)
+            self.rbf = make_basis(params.nn, self.n_joints)
+            self.state = AdaptiveState(params, self.batch, self.rbf.size)
         else:
             self.state.params = params
         self.params = params
@@ -220,7 +220,8 @@ class AdaptiveNNLaw:
         z = x - xd                                                               # (4)
         alpha, dalpha, phi = self._terms(x, dx, xd, dxd, ddxd, p.kc, p.kz)
         omega = dx - alpha                                                       # (5)
-        S = self.rbf(np.concatenate([x, dx, alpha, dalpha], axis=-1))
+        Z = np.concatenate([x, dx, alpha, dalpha], axis=-1)
+        S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)
         tanh_w = np.tanh(omega / p.delta)
         # (20) with this law's phi: tau_x = -K_w omega - phi + W^T S - p_hat tanh(omega/delta)
         tau_x = -p.kw * omega - phi + (st.W @ S[:, :, None])[:, :, 0] - st.p_hat * tanh_w

@@ -80,7 +80,7 @@ from .errors import (
     ShapeError,
 )
 from .kinematics import RRPKinematics
-from .rbf import RBFNetwork, RBFParams
+from .rbf import RBFParams, make_basis
 from .validate import axis_vector, positive_vector
 
 __all__ = ['ControllerParams', 'AdaptiveState', 'StepDiagnostics', 'IblfController',
@@ -179,13 +179,15 @@ class AdaptiveState:
     W is still the previous sample's W when the step is taken.
     """
 
-    def __init__(self, params: ControllerParams, batch: int) -> None:
+    def __init__(self, params: ControllerParams, batch: int, features: int | None = None) -> None:
         self.params = params
         self.batch = batch
+        # l, the length of S: nn.nodes for the RBF basis; the law's basis size otherwise
+        self.features = params.nn.nodes if features is None else int(features)
         self.reset()
 
     def reset(self) -> None:
-        p, n, l_ = self.params, self.batch, self.params.nn.nodes
+        p, n, l_ = self.params, self.batch, self.features
         self.W = np.full((n, 3, l_), float(p.weight_initial))
         self.p_hat = np.tile(p.p_hat_initial, (n, 1))
         self.S = np.zeros((n, l_))              # S(Z) at the previous sample
@@ -243,12 +245,12 @@ class IblfController:
         self._rrp = getattr(kin, 'guards', None) == 'rrp'
         self._revolute = np.asarray(kin.revolute, dtype=bool)
         self._set(params)
-        self.state = AdaptiveState(params, batch)
+        self.state = AdaptiveState(params, batch, self.rbf.size)
         self.frozen = False
 
     def _set(self, params: ControllerParams) -> None:
         self.params = params
-        self.rbf = RBFNetwork(params.nn)
+        self.rbf = make_basis(params.nn, self.n_joints)     # RBF or structured (issue 18)
         self._lists(params)
 
     def _check_joints(self, params: ControllerParams) -> None:
@@ -286,7 +288,7 @@ class IblfController:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
         if params.nn != self.params.nn:
             self._set(params)
-            self.state = AdaptiveState(params, self.batch)
+            self.state = AdaptiveState(params, self.batch, self.rbf.size)
         else:
             self.params = params
             self.state.params = params
@@ -350,7 +352,7 @@ class IblfController:
             alpha, dalpha, phi = iblf.axis_terms(xs, dx, xdr, dxd, ddxd, kc, p.kz)   # (13), (18)
         omega = dx - alpha                                                           # (5)
         Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
-        S = self.rbf(Z)                                                              # (N, l)
+        S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)                   # (N, l)
         tanh_w = np.tanh(omega / p.delta)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
         tau_x = -p.kw * omega - phi + (st.W @ S[:, :, None])[:, :, 0] - st.p_hat * tanh_w

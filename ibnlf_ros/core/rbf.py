@@ -16,6 +16,12 @@ Layouts (``centers``):
 ``input_scale`` is a multiplier, not a divisor: 0 removes an input from the distance (every
 node ignores it), and a larger value makes each RBF narrower along that input (w_i = 2 halves
 its width there). The default 1 leaves Z as it is.
+
+Bases (``basis``): ``rbf`` (the above, the default) or ``structured``, the lattice regressor of
+``ibnlf_ros.core.structured`` (issue 18), which reads ``lattice``, ``lattice_low``,
+``lattice_high``, ``lattice_width``, ``velocity_scale``, ``acceleration_scale`` and
+``friction_width`` and ignores the RBF fields (nodes, centers, width, input_scale, ranges).
+``make_basis`` builds either; ``feature_count`` is the length l of S either way.
 """
 
 from __future__ import annotations
@@ -28,10 +34,11 @@ import numpy as np
 from .errors import ParameterError
 from .validate import axis_vector
 
-__all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'N_INPUTS']
+__all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'BASES', 'N_INPUTS', 'make_basis']
 
 N_INPUTS = 12
 LAYOUTS = ('literal', 'grid', 'halton', 'random')
+BASES = ('rbf', 'structured')
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 
@@ -45,8 +52,18 @@ class RBFParams:
     range_high: np.ndarray = field(default_factory=lambda: np.ones(N_INPUTS))
     grid_inputs: tuple[int, ...] = (0, 1, 2)
     seed: int = 0
+    # the structured basis (basis = 'structured'; ibnlf_ros.core.structured)
+    basis: str = 'rbf'
+    lattice: tuple[int, ...] = (3, 9, 9)     # lattice nodes per position axis
+    lattice_low: np.ndarray = field(default_factory=lambda: -np.ones(3))   # [m], x - c
+    lattice_high: np.ndarray = field(default_factory=lambda: np.ones(3))
+    lattice_width: float = 1.0               # Gaussian std in lattice spacings
+    velocity_scale: float = 1.0              # v_s [m/s]
+    acceleration_scale: float = 10.0         # a_s [m/s^2]
+    friction_width: float = 0.02             # eps_f of tanh(dq / eps_f) [rad/s or m/s]
 
     def __post_init__(self) -> None:
+        self._check_structured()
         if not isinstance(self.nodes, (int, np.integer)) or isinstance(self.nodes, bool) \
                 or self.nodes < 1:
             raise ParameterError(f'nn.nodes must be an integer >= 1, got {self.nodes!r}')
@@ -76,12 +93,43 @@ class RBFParams:
                                      f'{len(gi)} for a grid, got {self.nodes}')
         object.__setattr__(self, 'grid_inputs', gi)
 
+    def _check_structured(self) -> None:
+        if self.basis not in BASES:
+            raise ParameterError(f'nn.basis must be one of {BASES}, got {self.basis!r}')
+        lat = tuple(self.lattice)
+        if len(lat) != 3 or any(isinstance(c, bool) or not isinstance(c, (int, np.integer))
+                                or c < 1 for c in lat):
+            raise ParameterError(f'nn.lattice must be 3 integers >= 1 (nodes per position '
+                                 f'axis), got {list(lat)}')
+        object.__setattr__(self, 'lattice', tuple(int(c) for c in lat))
+        low = axis_vector('nn.lattice_low', self.lattice_low, 3)
+        high = axis_vector('nn.lattice_high', self.lattice_high, 3)
+        if np.any(high <= low):
+            raise ParameterError(f'nn.lattice_high must be > nn.lattice_low on every axis, got '
+                                 f'low={low.tolist()} high={high.tolist()}')
+        object.__setattr__(self, 'lattice_low', low)
+        object.__setattr__(self, 'lattice_high', high)
+        for name in ('lattice_width', 'velocity_scale', 'acceleration_scale',
+                     'friction_width'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0.0):
+                raise ParameterError(f'nn.{name} must be finite and > 0, got {v!r}')
+
+    def feature_count(self, n_joints: int = 3) -> int:
+        """l, the length of S: ``nodes`` (rbf), or lattice nodes x (16 + n_joints)."""
+        if self.basis == 'rbf':
+            return self.nodes
+        from .structured import FACTORS
+        return int(np.prod(self.lattice)) * (len(FACTORS) + int(n_joints))
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, RBFParams):
             return NotImplemented
         return all(np.array_equal(getattr(self, f), getattr(other, f))
                    for f in ('nodes', 'centers', 'width', 'input_scale', 'range_low',
-                             'range_high', 'grid_inputs', 'seed'))
+                             'range_high', 'grid_inputs', 'seed', 'basis', 'lattice',
+                             'lattice_low', 'lattice_high', 'lattice_width', 'velocity_scale',
+                             'acceleration_scale', 'friction_width'))
 
     __hash__ = None
 
@@ -131,7 +179,12 @@ class RBFLayout(NamedTuple):
 class RBFNetwork:
     """Vectorised evaluation of S(Z) for Z of shape (..., 12)."""
 
+    needs_dq = False
+
     def __init__(self, params: RBFParams) -> None:
+        if params.basis != 'rbf':
+            raise ParameterError(f'RBFNetwork evaluates nn.basis rbf, got {params.basis!r} '
+                                 '(make_basis builds either)')
         self.params = params
         self.centers = params.make_centers()
         # fold scale and eta^2 into one weight per input: ||(Z - mu) * k||^2
@@ -150,8 +203,21 @@ class RBFNetwork:
                          np.ascontiguousarray(self._ck, dtype=float).copy(),
                          np.ascontiguousarray(self._ck2, dtype=float).copy())
 
-    def __call__(self, Z: np.ndarray) -> np.ndarray:
-        """S(Z): shape (..., l). Uses |a - b|^2 = |a|^2 - 2 a.b + |b|^2 (one matmul)."""
+    @property
+    def size(self) -> int:
+        return self.params.nodes
+
+    def __call__(self, Z: np.ndarray, dq: np.ndarray | None = None) -> np.ndarray:
+        """S(Z): shape (..., l); dq is not used. One matmul: |a - b|^2 = |a|^2 - 2 a.b + |b|^2."""
         zk = Z * self._k
         d2 = np.sum(zk * zk, axis=-1)[..., None] - 2.0 * (zk @ self._ck.T) + self._ck2
         return np.exp(-np.maximum(d2, 0.0))
+
+
+def make_basis(params: RBFParams, n_joints: int = 3):
+    """The basis ``params.basis`` names: ``RBFNetwork`` or ``StructuredBasis``. Either is
+    called as S(Z, dq) -> (..., l), l = ``size`` = ``params.feature_count(n_joints)``."""
+    if params.basis == 'rbf':
+        return RBFNetwork(params)
+    from .structured import StructuredBasis
+    return StructuredBasis(params, n_joints)

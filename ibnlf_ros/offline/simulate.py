@@ -236,6 +236,9 @@ def choose_engine(sc: Scenario, engine: str = 'auto') -> tuple[str, str]:
         return 'c', 'c (the compiled engine; --engine numba is the removed engine\'s name)'
     if engine == 'c':
         return 'c', 'c (the compiled engine), as asked'
+    if sc.controller_params.nn.basis != 'rbf':        # the compiled engine has the RBF only
+        return 'numpy', f'numpy, because the compiled engine has no nn.basis ' \
+                        f'{sc.controller_params.nn.basis!r}'
     from .engine import batch
     why = batch.unsupported(sc)
     if why is not None:

@@ -7,7 +7,7 @@ from collections.abc import Mapping
 from ..core.controller import ControllerParams
 from ..core.errors import ParameterError
 from ..core.kinematics import make_kinematics
-from ..core.rbf import LAYOUTS, RBFParams
+from ..core.rbf import BASES, LAYOUTS, RBFParams
 from ..core.supervisor import FAULT_ACTIONS
 from .spec import ParamSpec, merge
 
@@ -87,6 +87,28 @@ CONTROLLER_SCHEMA = (
     _P('nn.grid_inputs', 'int_array', [0, 1, 2], 'Inputs spanned by the grid layout (0..11)',
        read_only=True, min=0, max=11),
     _P('nn.seed', 'int', 0, 'Seed of the random and halton layouts', read_only=True, min=0),
+    _P('nn.basis', 'string', 'rbf', 'What S(Z) is: rbf, the paper\'s Gaussian RBF network '
+       '(the nn.nodes .. nn.seed above); structured, a lattice over the position times the '
+       'factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics '
+       'are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below)',
+       read_only=True, choices=BASES),
+    _P('nn.lattice', 'int_array', [3, 9, 9], 'structured: lattice nodes per position axis '
+       '(x1, x2, x3)', read_only=True, length=3, min=1, max=1000),
+    _P('nn.lattice_low', 'double_array', [-1.0] * 3, 'structured: lower corner of the lattice, '
+       'in box coordinates x - box_center', 'm', read_only=True, length=3, min=-1e6, max=1e6),
+    _P('nn.lattice_high', 'double_array', [1.0] * 3, 'structured: upper corner of the lattice',
+       'm', read_only=True, length=3, min=-1e6, max=1e6),
+    _P('nn.lattice_width', 'double', 1.0, 'structured: standard deviation of the lattice '
+       'Gaussians, in lattice spacings', read_only=True, min=0.0, min_exclusive=True,
+       max=1e3),
+    _P('nn.velocity_scale', 'double', 1.0, 'structured: v_s, dx / v_s and dx alpha^T / v_s^2 '
+       'are the velocity factors', 'm/s', read_only=True, min=0.0, min_exclusive=True,
+       max=1e6),
+    _P('nn.acceleration_scale', 'double', 10.0, 'structured: a_s, dalpha / a_s is the inertia '
+       'factor', 'm/s^2', read_only=True, min=0.0, min_exclusive=True, max=1e6),
+    _P('nn.friction_width', 'double', 0.02, 'structured: eps_f of the Coulomb factors '
+       'tanh(dq_j / eps_f), one per joint', 'rad/s or m/s', read_only=True, min=0.0,
+       min_exclusive=True, max=1e6),
     _P('joints', 'string_array', ['joint1', 'joint2', 'joint3'],
        'Joint names, matched by name in /joint_states; the order of q and of the command. '
        'rrp: three names for (q1, q2, q3); urdf: the URDF joints the controller drives (every '
@@ -173,7 +195,12 @@ def controller_params_from(values: Mapping[str, object], kinematics=None) -> Con
     nn = RBFParams(nodes=v['nn.nodes'], centers=v['nn.centers'], width=float(v['nn.width']),
                    input_scale=v['nn.input_scale'], range_low=v['nn.range_low'],
                    range_high=v['nn.range_high'], grid_inputs=tuple(v['nn.grid_inputs']),
-                   seed=v['nn.seed'])
+                   seed=v['nn.seed'], basis=v['nn.basis'], lattice=tuple(v['nn.lattice']),
+                   lattice_low=v['nn.lattice_low'], lattice_high=v['nn.lattice_high'],
+                   lattice_width=float(v['nn.lattice_width']),
+                   velocity_scale=float(v['nn.velocity_scale']),
+                   acceleration_scale=float(v['nn.acceleration_scale']),
+                   friction_width=float(v['nn.friction_width']))
     return ControllerParams(
         kc=v['kc'], kz=v['kz'], kw=v['kw'], gamma=v['gamma'], sigma=v['sigma'],
         sigma_p=v['sigma_p'], delta=v['delta'], effort_limit=limit,

@@ -1,0 +1,97 @@
+"""A structured basis S(Z) that covers the arm's state space (issue 18; docs/derivations.md).
+
+The paper's NN stands in for F*(Z) = M_x(x) dalpha + C_x(x, dx) alpha + G_x(x) + F_x, the task-
+space dynamics along the virtual control ((21), with C_x alpha: (D2) of docs/derivations.md).
+F* is linear in dalpha and in alpha, C_x(x, dx) is linear in dx, and G_x depends on x only:
+the structure of Ge, Hang and Woon (IEEE TIE 44 (1997) 746-752) in task space and of Ge, Lee
+and Harris (1998) in joint space. So one low-dimensional lattice over the position suffices:
+
+    S(Z) = g(x) (x) v(Z),    (l = P * m entries: every lattice node times every factor)
+    v = [1, dalpha / a_s, vec(dx alpha^T) / v_s^2, dx / v_s, tanh(dq / eps_f)],
+
+- g(x) (P,): normalised Gaussians on a lattice of n1 x n2 x n3 nodes (``nn.lattice``) over
+  [lattice_low, lattice_high] (``nn.lattice_low``/``high``, box coordinates x - c), the
+  standard deviation ``nn.lattice_width`` lattice spacings on each axis. The Gaussians are
+  separable and normalised per axis, g_abc = g1_a g2_b g3_c with sum_a g1_a = 1, so g is a
+  partition of unity (sum_p g_p = 1: a constant is represented exactly) and only 3 short
+  1-D exponentials are evaluated;
+- 1: G_x(x) (and any other position-only force); dalpha (3): the columns of M_x(x);
+  dx alpha^T (9): the entries c_ijk(x) of C_x(x, dx) alpha = sum_jk c_ijk dx_j alpha_k;
+  dx (3): viscous friction J^-T f_v J^-1 dx; tanh(dq / eps_f) (n, one per joint): Coulomb
+  friction, which acts per joint, J^-T f_c sign(dq), with the measured joint velocities
+  (the controller measures them; the kinematics are known, the dynamics are not).
+  a_s (``nn.acceleration_scale``) and v_s (``nn.velocity_scale``) keep the factors O(1).
+
+m = 1 + 3 + 9 + 3 + n. Weights enter linearly and S is bounded on the compact set of the
+closed loop (x in the box, bounded velocities), so the laws (22)-(23) apply as they are
+((D4)-(D5) of docs/derivations.md). The same S serves every task axis, each with its own
+weights, as in the paper.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ['StructuredBasis', 'FACTORS']
+
+# the factors v(Z) multiplying each lattice node, without the n friction factors
+FACTORS = ('1', 'dalpha1', 'dalpha2', 'dalpha3',
+           *(f'dx{j}*alpha{k}' for j in (1, 2, 3) for k in (1, 2, 3)),
+           'dx1', 'dx2', 'dx3')
+
+
+class StructuredBasis:
+    """S(Z, dq) for Z (..., 12) = [x, dx, alpha, dalpha] and dq (..., n): shape (..., l)."""
+
+    needs_dq = True
+
+    def __init__(self, params, n_joints: int = 3) -> None:
+        self.params = params
+        self.n_joints = int(n_joints)
+        counts = [int(c) for c in params.lattice]
+        low, high = params.lattice_low, params.lattice_high
+        self.axes = []            # (centres (n_i,), 1 / (width * spacing)) per position axis
+        for i, n in enumerate(counts):
+            if n == 1:
+                self.axes.append((np.array([0.5 * (low[i] + high[i])]), 0.0))
+            else:
+                c = np.linspace(low[i], high[i], n)
+                self.axes.append((c, 1.0 / (params.lattice_width * (c[1] - c[0]))))
+        self.lattice_nodes = int(np.prod(counts))
+        self.factors = len(FACTORS) + self.n_joints
+        self.size = self.lattice_nodes * self.factors
+        self._inv_a = 1.0 / params.acceleration_scale
+        self._inv_v = 1.0 / params.velocity_scale
+        self._inv_f = 1.0 / params.friction_width
+
+    @property
+    def nodes(self) -> int:
+        return self.size
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        """g(x): (..., P), the normalised Gaussians; node (a, b, c) at index a n2 n3 + b n3 + c."""
+        g = None
+        for i, (c, k) in enumerate(self.axes):
+            e = np.exp(-np.square((x[..., i, None] - c) * k))
+            e = e / np.sum(e, axis=-1, keepdims=True)
+            g = e if g is None else (g[..., :, None] * e[..., None, :]).reshape(
+                *e.shape[:-1], -1)
+        return g
+
+    def factor_vector(self, Z: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """v(Z, dq): (..., m)."""
+        dx, alpha, dalpha = Z[..., 3:6], Z[..., 6:9], Z[..., 9:12]
+        prod = (dx[..., :, None] * alpha[..., None, :]).reshape(*dx.shape[:-1], 9)
+        one = np.ones(dx.shape[:-1] + (1,))
+        return np.concatenate([one, dalpha * self._inv_a, prod * (self._inv_v * self._inv_v),
+                               dx * self._inv_v, np.tanh(dq * self._inv_f)], axis=-1)
+
+    def __call__(self, Z: np.ndarray, dq: np.ndarray | None = None) -> np.ndarray:
+        Z = np.asarray(Z, dtype=float)
+        if dq is None:
+            raise ValueError('the structured basis needs the joint velocities dq (its '
+                             'Coulomb friction factors)')
+        dq = np.broadcast_to(np.asarray(dq, dtype=float), Z.shape[:-1] + (self.n_joints,))
+        g = self.position(Z[..., 0:3])
+        v = self.factor_vector(Z, dq)
+        return (g[..., :, None] * v[..., None, :]).reshape(*Z.shape[:-1], self.size)
