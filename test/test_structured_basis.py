@@ -1,0 +1,137 @@
+"""The structured basis (nn.basis: structured, issue 18) and the function it has to learn.
+
+Independent checks: the true task-space function F* of sim_plant.task_space against the plant
+itself (finite differences of the forward kinematics), Property 2 for its C_x, the basis's
+structure (partition of unity, linearity in dalpha and alpha, against finite differences),
+and a least-squares fit of F* by the basis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ibnlf_ros.core.controller import IblfController
+from ibnlf_ros.core.kinematics import RRPKinematics
+from ibnlf_ros.core.rbf import RBFParams, make_basis
+from ibnlf_ros.core.structured import StructuredBasis
+from ibnlf_ros.params.controller import controller_params_from
+from sim_plant.dynamics import RRPDynamics
+from sim_plant.task_space import task_space_function, task_space_matrices
+
+KIN = RRPKinematics()
+DYN = RRPDynamics()
+LOW = np.array([-0.2, 0.5, -0.3])        # a region of the box off the singular cylinder
+HIGH = np.array([0.2, 1.1, 0.3])
+
+
+def _states(rng, n):
+    x = rng.uniform(LOW, HIGH, (n, 3))
+    dx = rng.normal(0.0, 1.0, (n, 3)) * [0.3, 1.0, 1.0]
+    alpha = dx + rng.normal(0.0, 0.2, (n, 3))
+    dalpha = rng.normal(0.0, 5.0, (n, 3))
+    q = KIN.ik(x)
+    dq = np.linalg.solve(KIN.jacobian(q), dx[..., None])[..., 0]
+    return x, dx, alpha, dalpha, q, dq
+
+
+def test_task_space_function_reproduces_the_plant():
+    """tau = J^T F*(x, dx, alpha = dx, dalpha) makes the plant accelerate at x_ddot = dalpha."""
+    rng = np.random.default_rng(1)
+    x, dx, _, dalpha, q, dq = _states(rng, 50)
+    F = task_space_function(DYN, KIN, x, dx, dx, dalpha)
+    tau = (np.swapaxes(KIN.jacobian(q), -1, -2) @ F[..., None])[..., 0]
+    ddq = DYN.acceleration(q, dq, tau)
+    h = 1e-4                                 # x_ddot = J ddq + d^2/ds^2 p(q + s dq)
+    curv = (KIN.fk(q + h * dq) - 2.0 * KIN.fk(q) + KIN.fk(q - h * dq)) / h ** 2
+    ddx = (KIN.jacobian(q) @ ddq[..., None])[..., 0] + curv
+    assert np.max(np.abs(ddx - dalpha)) < 1e-4 * np.max(np.abs(dalpha))
+
+
+def test_task_space_coriolis_satisfies_property_2():
+    """M_x_dot - 2 C_x is skew symmetric (Property 2), M_x_dot by a central difference."""
+    rng = np.random.default_rng(2)
+    _, _, _, _, q, dq = _states(rng, 20)
+    Mx, Cx, _, _ = task_space_matrices(DYN, KIN, q, dq)
+    h = 1e-6
+    ddq = rng.normal(size=q.shape)           # any acceleration: M_x(q(t)) depends on q only
+    Mp = task_space_matrices(DYN, KIN, q + h * dq + 0.5 * h * h * ddq, dq)[0]
+    Mm = task_space_matrices(DYN, KIN, q - h * dq + 0.5 * h * h * ddq, dq)[0]
+    N = (Mp - Mm) / (2.0 * h) - 2.0 * Cx
+    assert np.max(np.abs(N + np.swapaxes(N, -1, -2))) < 1e-5 * np.max(np.abs(Mx))
+
+
+def _basis(**kw):
+    return make_basis(RBFParams(basis='structured', **kw))
+
+
+def test_basis_shape_partition_of_unity_and_batching():
+    b = _basis(lattice=(2, 3, 4), lattice_low=LOW, lattice_high=HIGH)
+    assert isinstance(b, StructuredBasis) and b.size == 24 * 19
+    assert RBFParams(basis='structured', lattice=(2, 3, 4)).feature_count() == b.size
+    rng = np.random.default_rng(3)
+    Z = rng.normal(size=(5, 12))
+    dq = rng.normal(size=(5, 3))
+    S = b(Z, dq)
+    assert S.shape == (5, b.size)
+    g = b.position(Z[:, :3])
+    np.testing.assert_allclose(g.sum(-1), 1.0, rtol=1e-12)     # a partition of unity
+    np.testing.assert_allclose(S.reshape(5, 24, 19)[:, :, 0], g)
+    np.testing.assert_allclose(b(Z[2], dq[2]), S[2], rtol=1e-13)   # one robot = its row
+    with pytest.raises(ValueError, match='dq'):
+        b(Z)
+
+
+def test_basis_derivatives_against_finite_differences():
+    """dS/d dalpha_j = g (x) e_j / a_s exactly; dS/d alpha_k = g (x) (dx_j e_jk) / v_s^2."""
+    b = _basis(lattice=(2, 3, 3), lattice_low=LOW, lattice_high=HIGH, acceleration_scale=7.0,
+               velocity_scale=1.5)
+    rng = np.random.default_rng(4)
+    Z, dq = rng.normal(size=12), rng.normal(size=3)
+    g = b.position(Z[:3])
+    h = 1e-5
+    for j in range(3):
+        e = np.zeros(12)
+        e[9 + j] = h
+        d = ((b(Z + e, dq) - b(Z - e, dq)) / (2 * h)).reshape(-1, 19)
+        want = np.zeros(19)
+        want[1 + j] = 1.0 / 7.0
+        np.testing.assert_allclose(d, np.outer(g, want), atol=1e-9)
+        e = np.zeros(12)
+        e[6 + j] = h                       # alpha_j: the Coriolis products dx_k alpha_j
+        d = ((b(Z + e, dq) - b(Z - e, dq)) / (2 * h)).reshape(-1, 19)
+        want = np.zeros(19)
+        want[4 + 3 * np.arange(3) + j] = Z[3:6] / 1.5 ** 2
+        np.testing.assert_allclose(d, np.outer(g, want), atol=1e-9)
+
+
+def test_basis_represents_the_task_space_dynamics():
+    """Least squares of F* = M_x dalpha + C_x alpha + G_x + F_x over random states of a region
+    of the box: the residual is a few per cent of F*'s scale on fresh samples."""
+    rng = np.random.default_rng(5)
+    b = _basis(lattice=(2, 4, 4), lattice_low=LOW, lattice_high=HIGH, friction_width=0.01)
+
+    def data(n):
+        x, dx, alpha, dalpha, _, dq = _states(rng, n)
+        F = task_space_function(DYN, KIN, x, dx, alpha, dalpha)
+        return b(np.concatenate([x, dx, alpha, dalpha], -1), dq), F
+
+    A, F = data(2500)
+    At, Ft = data(1000)
+    W = np.linalg.lstsq(A, F, rcond=None)[0]
+    rel = np.sqrt(np.mean((At @ W - Ft) ** 2) / np.mean(Ft ** 2))
+    none = np.sqrt(np.mean((Ft - Ft.mean(0)) ** 2) / np.mean(Ft ** 2))
+    assert rel < 0.06, rel                   # 3.4 % measured
+    assert none > 0.5                        # F* is far from a constant there
+
+
+def test_default_basis_is_unchanged_and_controller_uses_the_structured_one():
+    p = controller_params_from({})
+    assert p.nn.basis == 'rbf' and p.nn.feature_count() == p.nn.nodes
+    p = controller_params_from({'nn.basis': 'structured', 'nn.lattice': [1, 2, 2]})
+    c = IblfController(p, batch=2)
+    assert c.state.W.shape == (2, 3, 4 * 19)
+    q = KIN.ik(np.array([0.1, 0.8, 0.2]))
+    tau, d = c.step(np.tile(q, (2, 1)), np.zeros((2, 3)), [0.1, 0.8, 0.2], [0, 0.3, 0],
+                    [0, 0, 0], 0.0)
+    assert tau.shape == (2, 3) and np.isfinite(tau).all()
