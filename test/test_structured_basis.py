@@ -135,3 +135,39 @@ def test_default_basis_is_unchanged_and_controller_uses_the_structured_one():
     tau, d = c.step(np.tile(q, (2, 1)), np.zeros((2, 3)), [0.1, 0.8, 0.2], [0, 0.3, 0],
                     [0, 0, 0], 0.0)
     assert tau.shape == (2, 3) and np.isfinite(tau).all()
+
+
+def test_general_preset_runs_on_numpy_and_keeps_paper_and_tuned():
+    from ibnlf_ros.offline.simulate import choose_engine, simulate_batch
+    from ibnlf_ros.scenario import load_scenario
+    sc = load_scenario('general', 0.2)
+    assert sc.controller_params.nn.basis == 'structured'
+    assert choose_engine(sc, 'auto')[0] == 'numpy'       # the C engine has the RBF only
+    for name in ('paper', 'tuned'):
+        assert load_scenario(name).controller_params.nn.basis == 'rbf'
+    s = simulate_batch(sc, record=False)['summary']
+    assert s['violations'][0] == 0 and np.isfinite(s['sum_sq_z']).all()
+
+
+def test_reference_suite_is_seeded_inside_the_box_and_off_the_cylinder():
+    from ibnlf_ros.core.reference import check_inside, make_reference
+    from ibnlf_ros.offline.references import INSIDE, KC, KINDS, R_MIN, suite
+    a, b = suite(3, 1, duration=5.0), suite(3, 1, duration=5.0)
+    assert a == b and [n.split('-')[0] for n, _ in a] == list(KINDS)
+    assert suite(4, 1, duration=5.0) != a
+    for _, spec in a:
+        ref = make_reference(spec)
+        check_inside(ref, INSIDE * KC, 0.0, 5.0)
+        x = ref.sample(np.linspace(0.0, 5.0, 501))[0]
+        assert np.min(np.hypot(x[:, 1], x[:, 2])) >= R_MIN - 1e-9
+        assert np.ptp(x, axis=0)[1:].min() > 0.1          # it moves
+
+
+def test_learning_table_columns():
+    from ibnlf_ros.offline.references import format_table, learning_table, suite
+    specs = suite(0, 1, kinds=('circle',), duration=0.3)
+    t = learning_table(['tuned'], specs, duration=0.3, window=0.1)
+    assert list(t['late_rms']) == ['tuned-off', 'tuned', 'ctc']
+    assert all(np.isfinite(list(c.values())).all() for c in t['late_rms'].values())
+    assert t['late_rms']['ctc'][specs[0][0]] < 1e-3      # the arm starts on the reference
+    assert 'circle-0.0' in format_table(t)

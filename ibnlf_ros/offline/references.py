@@ -17,8 +17,8 @@ the run; the arm is singular at l1 = 0.3 m and its safety wall starts at 1.5 l1)
 ``learning_table(scenarios, refs, ...)`` runs, on every reference (the arm starting on it, at
 rest where the reference is at rest), each scenario's law, the same law with learning off (the
 paper's NN: 512 nodes at 0, eta^2 = 25, Gamma = 100, sigma = 1: its weights leak within 10 ms)
-and computed torque with the true model (``ctc``), and returns late RMS ||z|| (the last
-``window`` seconds) and box violations. All references of one law run as one batch
+and computed torque with the true model (``ctc``), and returns late RMS ||z|| (the last 4 s,
+``simulate_batch``'s late window) and box violations. All references of one law run as one batch
 (``simulate_batch``, one robot per reference). ``python -m ibnlf_ros.offline.references``
 prints the table.
 """
@@ -186,9 +186,13 @@ def learning_table(scenarios, specs, duration: float = 20.0, window: float = 4.0
     for sc in scs:
         jobs += [(f'{sc.name}-off', learning_off(sc), 'iblf'), (sc.name, sc, 'iblf')]
     jobs.append(('ctc', scs[0], 'ctc'))
+    done = []                  # (controller, law, result): an identical run is not repeated
     for label, sc, law in jobs:
         t0 = time.perf_counter()
-        r = run_references(sc, refs, law=law, window=window, limit=limit)
+        r = next((res for c, lw, res in done if c == sc.controller and lw == law), None)
+        if r is None:
+            r = run_references(sc, refs, law=law, window=window, limit=limit)
+            done.append((sc.controller, law, r))
         cols[label] = dict(zip(names, r['late_rms'].tolist()))
         viol[label] = dict(zip(names, r['violations'].tolist()))
         if progress is not None:
