@@ -67,6 +67,8 @@ ibnlf_controller:
       acceleration_scale: 10.0
       # structured: eps_f of the Coulomb factors tanh(dq_j / eps_f), one per joint [rad/s or m/s] (read-only)
       friction_width: 0.02
+      # structured: clip every factor to +-limit, so S stays bounded in large transients; 0: no clip (read-only)
+      factor_limit: 0.0
     # Joint names, matched by name in /joint_states; the order of q and of the command. rrp: three names for (q1, q2, q3); urdf: the URDF joints the controller drives (every other joint is locked at its neutral position), or empty for the chain from base_frame to tip_frame (read-only)
     joints: ['joint1', 'joint2', 'joint3']
     # Kinematic model: rrp, the paper's arm; urdf, any serial arm from robot_description (Pinocchio) (read-only)

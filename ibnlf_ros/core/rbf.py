@@ -19,8 +19,9 @@ its width there). The default 1 leaves Z as it is.
 
 Bases (``basis``): ``rbf`` (the above, the default) or ``structured``, the lattice regressor of
 ``ibnlf_ros.core.structured`` (issue 18), which reads ``lattice``, ``lattice_low``,
-``lattice_high``, ``lattice_width``, ``velocity_scale``, ``acceleration_scale`` and
-``friction_width`` and ignores the RBF fields (nodes, centers, width, input_scale, ranges).
+``lattice_high``, ``lattice_width``, ``velocity_scale``, ``acceleration_scale``,
+``friction_width`` and ``factor_limit`` and ignores the RBF fields (nodes, centers, width,
+input_scale, ranges).
 ``make_basis`` builds either; ``feature_count`` is the length l of S either way.
 """
 
@@ -61,6 +62,7 @@ class RBFParams:
     velocity_scale: float = 1.0              # v_s [m/s]
     acceleration_scale: float = 10.0         # a_s [m/s^2]
     friction_width: float = 0.02             # eps_f of tanh(dq / eps_f) [rad/s or m/s]
+    factor_limit: float = 0.0                # clip each factor to +-limit; 0: no clip
 
     def __post_init__(self) -> None:
         self._check_structured()
@@ -114,6 +116,9 @@ class RBFParams:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0.0):
                 raise ParameterError(f'nn.{name} must be finite and > 0, got {v!r}')
+        v = self.factor_limit
+        if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0.0):
+            raise ParameterError(f'nn.factor_limit must be finite and >= 0, got {v!r}')
 
     def feature_count(self, n_joints: int = 3) -> int:
         """l, the length of S: ``nodes`` (rbf), or lattice nodes x (16 + n_joints)."""
@@ -129,7 +134,7 @@ class RBFParams:
                    for f in ('nodes', 'centers', 'width', 'input_scale', 'range_low',
                              'range_high', 'grid_inputs', 'seed', 'basis', 'lattice',
                              'lattice_low', 'lattice_high', 'lattice_width', 'velocity_scale',
-                             'acceleration_scale', 'friction_width'))
+                             'acceleration_scale', 'friction_width', 'factor_limit'))
 
     __hash__ = None
 

@@ -20,7 +20,10 @@ and Harris (1998) in joint space. So one low-dimensional lattice over the positi
   dx (3): viscous friction J^-T f_v J^-1 dx; tanh(dq / eps_f) (n, one per joint): Coulomb
   friction, which acts per joint, J^-T f_c sign(dq), with the measured joint velocities
   (the controller measures them; the kinematics are known, the dynamics are not).
-  a_s (``nn.acceleration_scale``) and v_s (``nn.velocity_scale``) keep the factors O(1).
+  a_s (``nn.acceleration_scale``) and v_s (``nn.velocity_scale``) keep the factors O(1);
+  ``nn.factor_limit`` > 0 clips each factor to +-limit (0: no clip), so S is bounded for any
+  state and a large transient (a start far from the reference) cannot drive the weights with
+  huge products dx alpha^T; within the limit the factors are the linear ones above.
 
 m = 1 + 3 + 9 + 3 + n. Weights enter linearly and S is bounded on the compact set of the
 closed loop (x in the box, bounded velocities), so the laws (22)-(23) apply as they are
@@ -63,6 +66,7 @@ class StructuredBasis:
         self._inv_a = 1.0 / params.acceleration_scale
         self._inv_v = 1.0 / params.velocity_scale
         self._inv_f = 1.0 / params.friction_width
+        self._limit = params.factor_limit
 
     @property
     def nodes(self) -> int:
@@ -83,8 +87,11 @@ class StructuredBasis:
         dx, alpha, dalpha = Z[..., 3:6], Z[..., 6:9], Z[..., 9:12]
         prod = (dx[..., :, None] * alpha[..., None, :]).reshape(*dx.shape[:-1], 9)
         one = np.ones(dx.shape[:-1] + (1,))
-        return np.concatenate([one, dalpha * self._inv_a, prod * (self._inv_v * self._inv_v),
-                               dx * self._inv_v, np.tanh(dq * self._inv_f)], axis=-1)
+        v = np.concatenate([one, dalpha * self._inv_a, prod * (self._inv_v * self._inv_v),
+                            dx * self._inv_v, np.tanh(dq * self._inv_f)], axis=-1)
+        if self._limit > 0.0:       # bounded everywhere: large transients do not drive (22)
+            np.clip(v, -self._limit, self._limit, out=v)
+        return v
 
     def __call__(self, Z: np.ndarray, dq: np.ndarray | None = None) -> np.ndarray:
         Z = np.asarray(Z, dtype=float)

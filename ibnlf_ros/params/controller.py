@@ -109,6 +109,8 @@ CONTROLLER_SCHEMA = (
     _P('nn.friction_width', 'double', 0.02, 'structured: eps_f of the Coulomb factors '
        'tanh(dq_j / eps_f), one per joint', 'rad/s or m/s', read_only=True, min=0.0,
        min_exclusive=True, max=1e6),
+    _P('nn.factor_limit', 'double', 0.0, 'structured: clip every factor to +-limit, so S stays '
+       'bounded in large transients; 0: no clip', read_only=True, min=0.0, max=1e6),
     _P('joints', 'string_array', ['joint1', 'joint2', 'joint3'],
        'Joint names, matched by name in /joint_states; the order of q and of the command. '
        'rrp: three names for (q1, q2, q3); urdf: the URDF joints the controller drives (every '
@@ -200,7 +202,8 @@ def controller_params_from(values: Mapping[str, object], kinematics=None) -> Con
                    lattice_width=float(v['nn.lattice_width']),
                    velocity_scale=float(v['nn.velocity_scale']),
                    acceleration_scale=float(v['nn.acceleration_scale']),
-                   friction_width=float(v['nn.friction_width']))
+                   friction_width=float(v['nn.friction_width']),
+                   factor_limit=float(v['nn.factor_limit']))
     return ControllerParams(
         kc=v['kc'], kz=v['kz'], kw=v['kw'], gamma=v['gamma'], sigma=v['sigma'],
         sigma_p=v['sigma_p'], delta=v['delta'], effort_limit=limit,
