@@ -1,10 +1,11 @@
-# Scenario "tuned": the paper's task (35)-(36) with NN settings that actually learn.
-# Why the paper's literal NN cannot learn: with sigma = 1 and Gamma = 100 the weights leak away
-# within 1/(Gamma sigma) = 10 ms, and 512 identical centres act as one node. Here the centres
-# form a 20 x 20 grid over the plane of the circle (x2, x3), the other inputs are ignored
-# (scale 0: along this periodic task the position fixes the phase), and the leakage is small.
-# Gains kz, kw, the plant and the reference are the paper's (see paper.yaml for sources).
-# One file drives `simulate tuned` and every node of `demo --scenario tuned`.
+# Scenario "general": the paper's task (35)-(36) with a basis that covers the arm, not one circle
+# (issue 18). The NN is the structured lattice of docs/derivations.md (D4): normalised Gaussians
+# on a 3 x 11 x 11 lattice over the box, each times the factors [1, dalpha, dx alpha^T, dx,
+# tanh(dq)] that the task-space dynamics M_x dalpha + C_x alpha + G_x + F_x are linear in, so
+# what is learned at a position holds for any speed and direction there. Gamma and the factor
+# limit were chosen on the seed-0 draws of ibnlf_ros/offline/references.py (not reported);
+# kz, kw, the plant and the reference are the paper's, as in tuned.yaml.
+# The compiled engine has the RBF only: `simulate general` runs numpy.
 /**:
   ros__parameters:
     scenario: 'general'
@@ -14,8 +15,8 @@ ibnlf_controller:
     kc: [0.25, 1.3, 1.3]                # constraint half-widths [m], (36)
     kz: [5.0, 5.0, 5.0]                 # kappa_z1..3 = 5 (section 4)
     kw: [100.0, 10.0, 10.0]             # K_w = diag(100, 10, 10) (section 4)
-    gamma: [100.0, 100.0, 100.0]        # Gamma_1..3 = 100, as the paper
-    sigma: [1.0e-5, 1.0e-5, 1.0e-5]     # tuned: leakage time 1/(Gamma sigma) = 1000 s
+    gamma: [20000.0, 20000.0, 20000.0]  # general: the factors are O(1) and S sums to <= |v|
+    sigma: [1.0e-5, 1.0e-5, 1.0e-5]     # as tuned; with this Gamma the leakage time is 5 s
     sigma_p: [0.1, 0.1, 0.1]            # SPEC: not given by the paper
     delta: [0.1, 0.1, 0.1]              # SPEC: not given by the paper [m/s]
     p_hat_initial: [0.1, 0.1, 0.1]      # SPEC: p_hat(0) > 0 required by (23), value not given
@@ -30,6 +31,7 @@ ibnlf_controller:
       velocity_scale: 1.0               # v_s [m/s]
       acceleration_scale: 10.0          # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
+      factor_limit: 3.0                 # clip factors: bounded S in the start transient
 plant:
   ros__parameters:
     masses: [1.0, 0.85, 1.0]            # m1, m2, m3 [kg] (SPEC section 3)

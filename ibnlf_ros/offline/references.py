@@ -119,8 +119,11 @@ def suite(seed: int = 0, per_kind: int = 2, kinds=KINDS, duration: float = 20.0)
 
 
 def learning_off(sc: Scenario) -> Scenario:
-    """The same law and gains with the paper's leaky NN (no learning to speak of)."""
-    return dataclasses.replace(sc, controller=dict(sc.controller, **PAPER_NN),
+    """The same law and gains with the paper's leaky NN (no learning to speak of): every nn.*
+    parameter at its default, then the paper's NN, Gamma and sigma."""
+    from ibnlf_ros.params.controller import CONTROLLER_SCHEMA
+    nn = {p.name: p.default for p in CONTROLLER_SCHEMA if p.name.startswith('nn.')}
+    return dataclasses.replace(sc, controller=dict(sc.controller, **nn, **PAPER_NN),
                                name=f'{sc.name}-off')
 
 
