@@ -123,7 +123,7 @@ def learning_off(sc: Scenario) -> Scenario:
     parameter at its default, then the paper's NN, Gamma and sigma."""
     from ibnlf_ros.params.controller import CONTROLLER_SCHEMA
     nn = {p.name: p.default for p in CONTROLLER_SCHEMA if p.name.startswith('nn.')}
-    return dataclasses.replace(sc, controller=dict(sc.controller, **nn, **PAPER_NN),
+    return dataclasses.replace(sc, controller=dict(sc.controller, **{**nn, **PAPER_NN}),
                                name=f'{sc.name}-off')
 
 
