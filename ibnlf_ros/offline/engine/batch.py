@@ -99,6 +99,9 @@ def unsupported(sc, law: str = 'iblf') -> str | None:
         return f'the compiled engine runs law iblf only, got {law!r}'
     if sc.controller['robot'] != 'rrp':
         return f'the compiled engine is RRP only, got robot {sc.controller["robot"]!r}'
+    basis = sc.controller_params.nn.basis
+    if basis != 'rbf':
+        return f'the compiled engine has the RBF basis only, got nn.basis {basis!r}'
     if PlantConfig(sc.plant).payload_step_time >= 0.0:
         return 'the compiled engine has no payload step'
     center = sc.controller_params.box_center
