@@ -14,7 +14,7 @@ the state into arrays; the noise drawn in numpy from the plant's generator, in b
 order the numpy path draws it (``run``); and the log and summary of ``simulate_batch``
 (``finish``; the summary through ``RunSummary.from_engine``, the same keys as the numpy
 path's accumulator). The numpy path stays the readable reference;
-``test/unit/offline/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and
+``test/integration/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and
 ``tuned`` scenarios and on runs where the safety filter of ``saturation`` acts.
 
 What is compiled, each beside the reference it mirrors:

@@ -1,7 +1,7 @@
 /* The offline closed loop in C: the iBLF step and the RK4 plant, per robot.
  *
  * Mirrors the numpy path expression by expression (same expressions, same order, so the two
- * agree to rounding; test/unit/offline/test_c_engine.py holds them to 1e-9):
+ * agree to rounding; test/integration/test_c_engine.py holds them to 1e-9):
  *   axis_terms  = iblf.axis_terms on floats, with its series branch
  *   fk_jac      = RRPKinematics: forward kinematics and Jacobian
  *   accel       = RRPDynamics._accel, LDL^T with M23 = 0
@@ -20,7 +20,7 @@
  *   RbfLayout   the network's centres and their factored form
  * ibnlf_record_size / ibnlf_record_field export the compiler's layout of each (sizeof and
  * offsetof of every field) so that clib checks its Structures against it on load, and
- * test/unit/offline/test_c_engine.py asserts they agree: a field added on one side only cannot go unseen.
+ * test/integration/test_c_engine.py asserts they agree: a field added on one side only cannot go unseen.
  */
 
 #include <math.h>
