@@ -3,9 +3,10 @@
 The rooms: ``test/unit`` (no ROS, mirrors the package; ``pytest test/unit`` in under a
 minute), ``test/integration`` (closed-loop runs, studies, whole bags and the offline
 commands; no ROS), ``test/ros`` (real rclpy nodes over DDS on localhost) and ``test/e2e``
-(whole runs through the installed nodes and commands). Every test of ``test/unit`` and
-``test/integration`` is marked ``numeric``: those are the tests ``.ci/run`` runs again under
-``NPY_DISABLE_CPU_FEATURES`` (test/unit/test_cpu.py).
+(whole runs through the installed nodes and commands). Every test of ``test/unit`` is marked
+``numeric``, and so are the integration tests that compare computed floats with constants or
+with the numpy path (``@pytest.mark.numeric``): those are the tests ``.ci/run`` runs again
+under ``NPY_DISABLE_CPU_FEATURES`` (test/unit/test_cpu.py).
 """
 
 import os
@@ -85,12 +86,12 @@ def demo_bag(tmp_path_factory):
     return tmp / 'run' / 'bag'
 
 
-NUMERIC_ROOMS = ('unit', 'integration')
+NUMERIC_ROOMS = ('unit',)
 
 
 def pytest_collection_modifyitems(config, items):
-    """``numeric``: every test of test/unit and test/integration (floating-point results
-    compared with tolerances, no ROS)."""
+    """``numeric``: every test of test/unit (floating-point results compared with
+    tolerances, no ROS), beside the tests marked so by hand."""
     for item in items:
         rel = Path(str(item.path)).resolve().relative_to(ROOT / 'test')
         if rel.parts and rel.parts[0] in NUMERIC_ROOMS:

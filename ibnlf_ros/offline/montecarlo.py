@@ -9,6 +9,7 @@ and DIR/summary.json.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -31,15 +32,17 @@ __all__ = ['sample_initial_states', 'sample_urdf_configurations', 'SIGMA_MIN', '
 
 
 def run_montecarlo(sc: Scenario, n: int, seed: int = 0, max_payload: float = 0.5,
-                   progress=None) -> dict:
+                   progress=None, compiled: bool = False) -> dict:
     """n runs from initial states and payloads U(0, max_payload) of ``seed``: per-run
     violations, max |x|/kc, late RMS |z| and peak |tau|, and the recorded ``log``.
+    ``compiled``: on the C engine (the iBLF on the RRP arm; equal to numpy to 1e-9).
 
     violations and max |x|/kc are of the measured position (the logged x, as ``simulate``
     reports a run); the summary's, which the other studies read, are of the true one.
     """
     q0, payloads, x0 = sample_initial_states(sc, n, seed, max_payload=max_payload)
-    log = simulate_chunk(sc, {'q0': q0, 'payload': payloads}, MONTECARLO, progress=progress)
+    settings = dataclasses.replace(MONTECARLO, compiled=True) if compiled else MONTECARLO
+    log = simulate_chunk(sc, {'q0': q0, 'payload': payloads}, settings, progress=progress)
     fig = figures(log['summary'], PlantConfig(sc.plant).dt)
     ratio = np.abs(log['x'] - log['box_center']) / log['kc']
     return {

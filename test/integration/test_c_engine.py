@@ -21,6 +21,7 @@ from ibnlf_ros.offline.engine import clib as cengine
 from ibnlf_ros.offline.engine.batch import factor_centres, simulate_batch_fast
 from ibnlf_ros.offline.simulate import simulate, simulate_batch
 
+pytestmark = pytest.mark.numeric        # against the numpy path, whatever its kernels
 
 @pytest.fixture(scope='module', autouse=True)
 def c_cache(tmp_path_factory):

@@ -47,8 +47,11 @@ def test_paper_weights_stay_bounded_and_torque_matches_spec(paper, paper_run):
 
 @pytest.mark.slow
 def test_tuned_cuts_late_rms_by_50x_against_paper_on_20s(paper, tuned):
+    """On the C engine (held to the numpy path to 1e-9 by test_c_engine.py): a property of
+    the law, 40 s of simulation in a fraction of a second."""
     p20, t20 = paper.with_duration(20.0), tuned.with_duration(20.0)
-    mp_, mt = metrics_of(p20, simulate(p20)), metrics_of(t20, simulate(t20))
+    mp_ = metrics_of(p20, simulate(p20, engine='c'))
+    mt = metrics_of(t20, simulate(t20, engine='c'))
     assert mt['violations'] == 0
     assert mp_['rms_z_total'] / mt['rms_z_total'] >= 50.0
     assert np.all(np.array(mp_['rms_z']) / np.array(mt['rms_z']) >= 50.0)
@@ -59,7 +62,8 @@ def test_tuned_cuts_late_rms_by_50x_against_paper_on_20s(paper, tuned):
 
 @pytest.mark.slow
 def test_montecarlo_random_starts_and_payloads_never_violate(tuned):
-    r = run_montecarlo(tuned.with_duration(10.0), n=20, seed=1, max_payload=0.5)
+    # on the C engine (equal to numpy to 1e-9); the numpy path's Monte Carlo is test_driver's
+    r = run_montecarlo(tuned.with_duration(10.0), n=20, seed=1, max_payload=0.5, compiled=True)
     assert len(r['violations']) == 20
     assert np.all(r['violations'] == 0), r['violations']
     assert np.all(r['max_abs_x_over_kc'] < 1.0)
@@ -109,6 +113,7 @@ PAPER_10S = {
 PAPER_10S_RTOL = 1e-12
 
 
+@pytest.mark.numeric
 def test_paper_metrics_are_those_of_the_law_without_limits(paper, paper_run):
     m = metrics_of(paper, paper_run)
     for key, want in PAPER_10S.items():
