@@ -23,6 +23,7 @@ from ibnlf_ros.offline.simulate import simulate, simulate_batch
 
 pytestmark = pytest.mark.numeric        # against the numpy path, whatever its kernels
 
+
 @pytest.fixture(scope='module', autouse=True)
 def c_cache(tmp_path_factory):
     """A private build cache: the tests build the library themselves, never reuse a stale one."""
