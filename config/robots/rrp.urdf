@@ -1,5 +1,5 @@
 <?xml version="1.0"?>
-<!-- The paper's RRP arm (SPEC section 3) as a URDF: the same kinematics as
+<!-- The paper's RRP arm (docs/derivations.md) as a URDF: the same kinematics as
      ibnlf_ros/core/kinematics.py (RRPKinematics, l1 = 0.3 m) and the same dynamics as
      sim_plant/dynamics.py (RRPDynamics at its defaults: m = 1, 0.85, 1 kg, l2 = 0.4 m,
      f_v = 2, f_c = 1.5), so that Pinocchio on this file reproduces the hand-written model
