@@ -30,8 +30,7 @@ from .progress import sim_time_printer
 from .summary import RunSummary
 
 __all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
-           'choose_engine',
-           'EXIT_LEFT_THE_BOX', 'main']
+           'choose_engine', 'EXIT_LEFT_THE_BOX', 'main']
 
 
 EXIT_LEFT_THE_BOX = 4      # simulate's (and demo's) exit status when a run violated the box

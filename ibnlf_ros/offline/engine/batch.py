@@ -50,8 +50,7 @@ from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 from ..summary import RunSummary
 
 __all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
-           'factor_centres',
-           'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
+           'factor_centres', 'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
 
 BLOCK = 500           # samples per compiled call (noise drawn and progress shown per block)
 ENGINES = ('c',)
