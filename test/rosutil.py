@@ -41,7 +41,14 @@ INSTALL, INSTALL_FOUND_BY = _install_prefix()
 LIB = INSTALL / 'lib' / 'ibnlf_ros'
 EXECUTABLES = ('controller', 'plant', 'reference', 'record', 'play', 'analyze', 'replay',
                'simulate', 'demo', 'montecarlo', 'study')
-_domains = itertools.count((os.getpid() * 7) % 90)
+# ROS domains 100-199, 100 per run: a test takes the next one. Under pytest-xdist each worker
+# (PYTEST_XDIST_WORKER=gwN of PYTEST_XDIST_WORKER_COUNT) has its own slice of them, so two
+# tests that run at once never share a domain; the start within the slice varies with the pid,
+# so two runs side by side are unlikely to meet either.
+_WORKER = int(os.environ.get('PYTEST_XDIST_WORKER', 'gw0').lstrip('gw') or 0)
+_WORKERS = max(1, int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1')))
+_SLICE = 100 // _WORKERS
+_domains = itertools.count((os.getpid() * 7) % _SLICE)
 
 
 def require_install() -> None:
@@ -57,7 +64,7 @@ def site_packages() -> Path:
 
 
 def new_domain() -> int:
-    return 100 + next(_domains) % 100
+    return 100 + _WORKER * _SLICE + next(_domains) % _SLICE
 
 
 def ros_env(tmp_path: Path, domain: int) -> dict:

@@ -123,7 +123,13 @@ def test_the_plant_exits_0_on_sigint_and_sigterm_and_prints_its_summary(ros, tmp
         try:
             p = procs.start('plant', 'plant', '--ros-args', '-p', 'mode:=realtime',
                             '-p', 'wait_for_subscribers:=0')
-            time.sleep(1.5)
+            # running, not merely started: its loop has begun (on a loaded machine Python's
+            # imports alone can take longer than any fixed sleep)
+            end = time.monotonic() + 60
+            while 'starting: ' not in procs.log('plant') and p.poll() is None:
+                assert time.monotonic() < end, 'plant: no "starting:" line after 60 s'
+                time.sleep(0.02)
+            time.sleep(0.3)                  # a few realtime ticks
             p.send_signal(sig)
             code = p.wait(20)
         finally:
