@@ -355,7 +355,7 @@ class IblfController:
         S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)                   # (N, l)
         tanh_w = np.tanh(omega / p.delta)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
-        tau_x = -p.kw * omega - phi + (st.W @ S[:, :, None])[:, :, 0] - st.p_hat * tanh_w
+        tau_x = -p.kw * omega - phi + _w_dot_s(st.W, S) - st.p_hat * tanh_w
         tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                     # (19) tau = J^T tau_x
         smin = near = None
         tau_ns = 0.0
@@ -423,7 +423,7 @@ class IblfController:
         diag = StepDiagnostics(
             x=x, dx=dx, z=z, omega=omega, alpha=alpha, dalpha=dalpha, tau_x=tau_x,
             tau_unsaturated=tau_nominal,
-            weight_norms=np.sqrt(np.einsum('nil,nil->ni', st.W, st.W)),
+            weight_norms=_weight_norms(st.W),
             p_hat=st.p_hat.copy(), barrier_margin=margin, saturated=saturated,
             violation=violation, adapted_dt=np.full(self.batch, h),
             dt_capped=dt > p.max_adaptation_dt, shortfall=shortfall, singular_value=smin,
@@ -467,6 +467,21 @@ class IblfController:
             arr = np.broadcast_to(arr, (len(values), n, width))
         _check_plausible(arr, names)
         return arr
+
+
+def _w_dot_s(W: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """W^T S per axis (N, 3) for W (N, 3, l), S (N, l); one robot: one BLAS product."""
+    if W.shape[0] == 1:
+        return np.dot(W[0], S[0])[None]
+    return (W @ S[:, :, None])[:, :, 0]
+
+
+def _weight_norms(W: np.ndarray) -> np.ndarray:
+    """|W_i| per robot and axis (N, 3) of W (N, 3, l). One robot with a large basis (the
+    structured one): a BLAS dot per axis, a third of einsum's time at l ~ 7000."""
+    if W.shape[0] == 1 and W.shape[2] > 1000:
+        return np.sqrt([[np.dot(r, r) for r in W[0]]])
+    return np.sqrt(np.einsum('nil,nil->ni', W, W))
 
 
 def check_dt(dt) -> float:

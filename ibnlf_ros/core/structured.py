@@ -29,18 +29,50 @@ m = 1 + 3 + 9 + 3 + n. Weights enter linearly and S is bounded on the compact se
 closed loop (x in the box, bounded velocities), so the laws (22)-(23) apply as they are
 ((D4)-(D5) of docs/derivations.md). The same S serves every task axis, each with its own
 weights, as in the paper.
+
+Evaluation. Each axis's Gaussians are normalised as exp(-(u_c^2 - min_c u_c^2)) / sum, u_c =
+(x_i - c) / (width spacing): the common factor exp(-min u^2) cancels, so this is the same g
+(to rounding) and it stays finite however far x is from the lattice. ``direct`` is the
+formula as written, vectorised over any leading shape (the batched path of many robots);
+one robot (Z of shape (12,) or (1, 12)) takes ``__call__``'s scalar path: the 3 short axes
+and the m factors on floats, then one outer product g (x) v, a few numpy calls instead of a
+few dozen (the controller node's step); the two agree to rounding (test_structured_basis).
+``layout()`` gives the constants of the evaluation to a compiled engine (engine.c's
+``StructuredLayout``).
 """
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 import numpy as np
 
-__all__ = ['StructuredBasis', 'FACTORS']
+__all__ = ['StructuredBasis', 'StructuredLayout', 'FACTORS']
 
 # the factors v(Z) multiplying each lattice node, without the n friction factors
 FACTORS = ('1', 'dalpha1', 'dalpha2', 'dalpha3',
            *(f'dx{j}*alpha{k}' for j in (1, 2, 3) for k in (1, 2, 3)),
            'dx1', 'dx2', 'dx3')
+
+
+class StructuredLayout(NamedTuple):
+    """The constants S(Z, dq) is evaluated with (``StructuredBasis.layout()``): what a compiled
+    engine reads. Axis i's Gaussians are exp(-((x_i - centres[i]) * inv_width[i])^2),
+    normalised over that axis; the factors are v of the module docstring, scaled by
+    ``inv_acceleration`` (1 / a_s), ``inv_velocity`` (1 / v_s) and ``inv_friction`` (1 /
+    eps_f) and clipped to +-``factor_limit`` (0: no clip). Node (a, b, c) times factor k is
+    entry ((a n2 + b) n3 + c) m + k of S."""
+    lattice: tuple[int, int, int]           # nodes per position axis (n1, n2, n3)
+    centres: tuple[np.ndarray, np.ndarray, np.ndarray]   # (n_i,) per axis [m], x - c
+    inv_width: np.ndarray                   # (3,) 1 / (width spacing) [1/m]; 0: one node
+    inv_acceleration: float
+    inv_velocity: float
+    inv_friction: float
+    factor_limit: float
+    n_joints: int
+    factors: int                            # m = 16 + n_joints
+    size: int                               # l = n1 n2 n3 m
 
 
 class StructuredBasis:
@@ -67,16 +99,26 @@ class StructuredBasis:
         self._inv_v = 1.0 / params.velocity_scale
         self._inv_f = 1.0 / params.friction_width
         self._limit = params.factor_limit
+        self._axes_lists = [(c.tolist(), float(k)) for c, k in self.axes]   # the scalar path
 
     @property
     def nodes(self) -> int:
         return self.size
 
+    def layout(self) -> StructuredLayout:
+        """The constants of the evaluation (copies: a reader may keep them)."""
+        return StructuredLayout(
+            tuple(int(c.size) for c, _ in self.axes),
+            tuple(np.ascontiguousarray(c, dtype=float).copy() for c, _ in self.axes),
+            np.array([k for _, k in self.axes], dtype=float), self._inv_a, self._inv_v,
+            self._inv_f, float(self._limit), self.n_joints, self.factors, self.size)
+
     def position(self, x: np.ndarray) -> np.ndarray:
         """g(x): (..., P), the normalised Gaussians; node (a, b, c) at index a n2 n3 + b n3 + c."""
         g = None
         for i, (c, k) in enumerate(self.axes):
-            e = np.exp(-np.square((x[..., i, None] - c) * k))
+            u2 = np.square((x[..., i, None] - c) * k)
+            e = np.exp(-(u2 - np.min(u2, axis=-1, keepdims=True)))   # the largest is 1
             e = e / np.sum(e, axis=-1, keepdims=True)
             g = e if g is None else (g[..., :, None] * e[..., None, :]).reshape(
                 *e.shape[:-1], -1)
@@ -93,12 +135,43 @@ class StructuredBasis:
             np.clip(v, -self._limit, self._limit, out=v)
         return v
 
-    def __call__(self, Z: np.ndarray, dq: np.ndarray | None = None) -> np.ndarray:
+    def direct(self, Z: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """S = g(x) (x) v(Z, dq) for Z (..., 12), dq (..., n), vectorised: (..., l)."""
         Z = np.asarray(Z, dtype=float)
-        if dq is None:
-            raise ValueError('the structured basis needs the joint velocities dq (its '
-                             'Coulomb friction factors)')
         dq = np.broadcast_to(np.asarray(dq, dtype=float), Z.shape[:-1] + (self.n_joints,))
         g = self.position(Z[..., 0:3])
         v = self.factor_vector(Z, dq)
         return (g[..., :, None] * v[..., None, :]).reshape(*Z.shape[:-1], self.size)
+
+    def __call__(self, Z: np.ndarray, dq: np.ndarray | None = None) -> np.ndarray:
+        if dq is None:
+            raise ValueError('the structured basis needs the joint velocities dq (its '
+                             'Coulomb friction factors)')
+        Z = np.asarray(Z, dtype=float)
+        dq = np.asarray(dq, dtype=float)
+        if Z.shape in ((12,), (1, 12)) and dq.shape in ((self.n_joints,),
+                                                        Z.shape[:-1] + (self.n_joints,)):
+            S = self._one(Z.ravel().tolist(), dq.ravel().tolist())
+            return S if Z.ndim == 1 else S[None]
+        return self.direct(Z, dq)
+
+    def _one(self, z: list, dq: list) -> np.ndarray:
+        """S (l,) of one robot: ``direct``'s expressions on floats, up to g (x) v."""
+        exp = math.exp
+        gs = []
+        for (c, k), xi in zip(self._axes_lists, z):
+            u2 = [((xi - ci) * k) ** 2 for ci in c]
+            lo = min(u2)
+            e = [exp(lo - u) for u in u2]       # = exp(-(u - lo)) exactly
+            s = sum(e)
+            gs.append([ei / s for ei in e])
+        ia, iv = self._inv_a, self._inv_v
+        ivv = iv * iv
+        dx, al = z[3:6], z[6:9]
+        v = np.array([1.0, *(d * ia for d in z[9:12]),
+                      *((d * a) * ivv for d in dx for a in al), *(d * iv for d in dx),
+                      *(math.tanh(w * self._inv_f) for w in dq)])
+        if self._limit > 0.0:
+            np.minimum(np.maximum(v, -self._limit, out=v), self._limit, out=v)
+        mul = np.multiply.outer
+        return mul(mul(mul(gs[0], gs[1]), gs[2]), v).reshape(self.size)

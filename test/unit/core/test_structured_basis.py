@@ -82,6 +82,96 @@ def test_basis_shape_partition_of_unity_and_batching():
         b(Z)
 
 
+def _plain_position(b, x):
+    """g(x) by the formula of (D4) as written: prod_k exp(-u_k^2) / sum, no stabilisation."""
+    g = np.ones(1)
+    for i, (c, k) in enumerate(b.axes):
+        e = np.exp(-(((x[i] - c) * k) ** 2))
+        g = np.multiply.outer(g, e / e.sum()).ravel()
+    return g
+
+
+def test_one_robot_path_equals_the_direct_formula():
+    """The scalar path (one robot: what the node's step runs) against S = g (x) v built from
+    the plain Gaussians and the factor vector, to 1e-12; with and without the factor clip."""
+    rng = np.random.default_rng(6)
+    for limit in (0.0, 3.0):
+        b = _basis(lattice=(3, 11, 11), lattice_low=[-0.25, -1.3, -1.3],
+                   lattice_high=[0.25, 1.3, 1.3], factor_limit=limit)
+        for _ in range(20):
+            Z = rng.normal(size=12) * np.r_[0.2, 0.8, 0.8, [1.5] * 6, [8.0] * 3]
+            dq = rng.normal(size=3) * 0.05
+            want = np.outer(_plain_position(b, Z[:3]), b.factor_vector(Z, dq)).ravel()
+            np.testing.assert_allclose(b(Z, dq), want, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(b(Z[None], dq[None])[0], want, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(b.direct(Z, dq), want, rtol=0, atol=1e-12)
+        if limit:
+            v = b.factor_vector(np.full(12, 10.0), np.ones(3))
+            assert v.max() == limit and v[0] == 1.0           # the clip acts, the 1 stays
+
+
+def test_far_from_the_lattice_the_gaussians_stay_a_partition_of_unity():
+    """exp(-u^2) underflows 27 spacings away; the normalisation relative to the nearest node
+    keeps g finite there (the nearest node gets the weight), on both paths."""
+    b = _basis(lattice=(2, 3, 4), lattice_low=LOW, lattice_high=HIGH)
+    Z = np.r_[50.0, -40.0, 0.05, np.zeros(9)]
+    for S in (b(Z, np.zeros(3)), b.direct(Z[None], np.zeros((1, 3)))[0]):
+        g = S.reshape(24, 19)[:, 0]
+        assert np.isfinite(S).all() and abs(g.sum() - 1.0) < 1e-12
+        assert g.argmax() == np.ravel_multi_index((1, 0, 2), (2, 3, 4))   # nearest node
+
+
+def test_layout_reproduces_the_basis():
+    """S rebuilt from ``layout()`` alone (what the compiled engine reads), entry
+    ((a n2 + b) n3 + c) m + k, equals the basis."""
+    b = _basis(lattice=(2, 3, 4), lattice_low=LOW, lattice_high=HIGH, factor_limit=2.0,
+               acceleration_scale=7.0, velocity_scale=1.5, friction_width=0.05)
+    L = b.layout()
+    assert L.lattice == (2, 3, 4) and L.factors == 19 and L.size == b.size
+    rng = np.random.default_rng(7)
+    Z, dq = rng.normal(size=12), rng.normal(size=3)
+    es = []
+    for c, k, x in zip(L.centres, L.inv_width, Z[:3]):
+        e = np.exp(-(((x - c) * k) ** 2))
+        es.append(e / e.sum())
+    dx, al, da = Z[3:6], Z[6:9], Z[9:12]
+    v = np.r_[1.0, da * L.inv_acceleration, np.outer(dx, al).ravel() * L.inv_velocity ** 2,
+              dx * L.inv_velocity, np.tanh(dq * L.inv_friction)]
+    v = np.clip(v, -L.factor_limit, L.factor_limit)
+    S = np.zeros(L.size)
+    for a in range(2):
+        for bb in range(3):
+            for c in range(4):
+                for k in range(19):
+                    S[((a * 3 + bb) * 4 + c) * 19 + k] = es[0][a] * es[1][bb] * es[2][c] * v[k]
+    np.testing.assert_allclose(b(Z, dq), S, rtol=0, atol=1e-13)
+
+
+def test_one_robot_step_equals_the_batched_step():
+    """The controller's one-robot path (scalar basis, BLAS products) and its batched path
+    give the same effort, weights and weight norms over a stretch of adaptation."""
+    p = controller_params_from({'nn.basis': 'structured', 'nn.lattice': [2, 5, 5],
+                                'nn.factor_limit': 3.0, 'gamma': [2000.0] * 3,
+                                'sigma': [1e-5] * 3})
+    one = [IblfController(p) for _ in range(3)]
+    many = IblfController(p, batch=3)
+    rng = np.random.default_rng(8)
+    x0 = np.array([[0.1, 0.8, 0.2], [-0.05, 0.6, -0.4], [0.0, -0.7, 0.5]])
+    for k in range(30):
+        x = x0 + 0.01 * np.sin(0.1 * k)
+        q = KIN.ik(x)
+        dq = rng.normal(size=(3, 3)) * 0.1
+        ref = (x0[0] + [0.0, 0.02, 0.0], [0.0, 0.3, 0.1], [0.0, 0.0, 1.0])
+        tau_b, d_b = many.step(q, dq, *ref, 0.001 if k else 0.0)
+        for i, c in enumerate(one):
+            tau, d = c.step(q[i], dq[i], *ref, 0.001 if k else 0.0)
+            np.testing.assert_allclose(tau, tau_b[i], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(d.weight_norms[0], d_b.weight_norms[i], rtol=1e-12)
+    for i, c in enumerate(one):
+        assert np.abs(c.state.W[0]).max() > 0.0
+        np.testing.assert_allclose(c.state.W[0], many.state.W[i], rtol=0, atol=1e-12)
+
+
 def test_basis_derivatives_against_finite_differences():
     """dS/d dalpha_j = g (x) e_j / a_s exactly; dS/d alpha_k = g (x) (dx_j e_jk) / v_s^2."""
     b = _basis(lattice=(2, 3, 3), lattice_low=LOW, lattice_high=HIGH, acceleration_scale=7.0,
