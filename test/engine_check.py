@@ -1,6 +1,7 @@
-"""What the compiled engine is held to against the numpy path (test/unit/offline
-test_c_engine): every logged series to ``tol`` relative to its scale, the same violation and
-saturation flags sample by sample, and the same per-run summary."""
+"""What the compiled engine is held to against the numpy path (test/integration/
+test_c_engine.py, on paper, tuned and general): every logged series to ``tol`` relative to
+its scale, the same violation and saturation flags sample by sample, and the same per-run
+summary."""
 
 import numpy as np
 

@@ -5,7 +5,6 @@
 # what is learned at a position holds for any speed and direction there. Gamma and the factor
 # limit were chosen on the seed-0 draws of ibnlf_ros/offline/references.py (not reported);
 # kz, kw, the plant and the reference are the paper's, as in tuned.yaml.
-# The compiled engine has the RBF only: `simulate general` runs numpy.
 /**:
   ros__parameters:
     scenario: 'general'

@@ -78,6 +78,48 @@ def test_the_distance_form_of_the_layer_matches_too(tuned):
     agree(simulate_batch(sc, batch=2), simulate_batch_fast(sc, batch=2, engine='c'))
 
 
+@pytest.fixture(scope='module')
+def general():
+    from ibnlf_ros.scenario import load_scenario
+    return load_scenario('general')
+
+
+def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
+    """The structured basis (nn.basis structured): the paper's start is far from the
+    reference, so the start transient saturates (the allocation acts) while W learns."""
+    from ibnlf_ros.offline.simulate import choose_engine
+    assert choose_engine(general)[0] == 'c'                 # auto picks the compiled engine
+    sc = general.with_duration(0.6)
+    a, b = simulate(sc), simulate(sc, engine='c')
+    assert np.count_nonzero(a['saturated']) > 10 and np.max(a['weight_norms']) > 1.0
+    agree(a, b)
+
+
+def test_general_batch_from_random_starts_matches_the_numpy_path(general):
+    """20 robots (two threads) on the numpy path's batched basis (``direct``)."""
+    sc = general.with_duration(0.2)
+    q0, payload, _ = sample_initial_states(sc, 20, seed=5)
+    args = (sc, q0, np.zeros_like(q0), payload)
+    a = simulate_batch(*args, track=3)
+    b = simulate_batch_fast(*args, track=3, engine='c')
+    agree(a, b)
+    assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
+
+
+def test_general_under_limits_and_noise_matches_the_numpy_path(general):
+    """Limits of 30 and measurement noise (the Coulomb factors tanh(dq / eps_f) see the
+    noisy joint velocities), with step disturbances that push some runs out of the box."""
+    sc = with_limits(general, 30.0, (1e-4, 1e-3), 0.4, seed=3)
+    draws = draw_feasible(sc.with_duration(1.0), 3, seed=3)
+    d = 10.0 * draws['d']
+    args = (sc, draws['q0'], np.zeros_like(draws['q0']), draws['payload'])
+    a = simulate_batch(*args, disturbance=step_disturbance(d, draws['t_on'], draws['t_off']))
+    b = simulate_batch_fast(*args, step_disturbance=(d, draws['t_on'], draws['t_off']),
+                            engine='c')
+    assert np.count_nonzero(a['saturated']) > 20 and np.max(a['shortfall']) > 0.0
+    agree(a, b)
+
+
 def test_the_ctypes_records_are_laid_out_as_the_c_structs():
     """sizeof, field names in order, offsetof and sizeof of every field, from the compiler."""
     import ctypes
@@ -126,6 +168,12 @@ def test_records_are_filled_by_name_every_field_once():
     r = cengine.PlantParams.of(m2=1, I1=2, I2=3, l1=4, fv=5, fc=6, eps=7, g=8, dt=9,
                                effort_limit=[10, 11, 12], substeps=4)
     assert (r.l1, list(r.effort_limit), r.substeps) == (4.0, [10.0, 11.0, 12.0], 4)
+    c = np.zeros(2)
+    r = cengine.StructuredLayout.of(lattice=[2, 3, 4], centres_x1=c, centres_x2=c,
+                                    centres_x3=c, inv_width=[1, 2, 3], inv_acceleration=0.1,
+                                    inv_velocity=1, inv_friction=50, factor_limit=3,
+                                    n_joints=3, factors=19, size=456)
+    assert (list(r.lattice), list(r.inv_width), r.size) == ([2, 3, 4], [1.0, 2.0, 3.0], 456)
 
 
 def test_what_it_does_not_support_is_refused_by_name(paper):

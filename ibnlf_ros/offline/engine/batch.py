@@ -9,19 +9,23 @@ ctypes, and splits the robots over threads.
 
 This module holds the packing of a run (``prepare``): the constants into the named records
 of ``clib`` (``IblfParams`` for the controller, ``PlantParams`` for the arm, ``RbfLayout`` for
-the network, each the ctypes mirror of the C struct of that name, filled by field name) and
+an RBF network or ``StructuredLayout`` for the structured basis, each the ctypes mirror of the
+C struct of that name, filled by field name from ``RBFNetwork.layout()`` or
+``StructuredBasis.layout()``) and
 the state into arrays; the noise drawn in numpy from the plant's generator, in blocks, in the
 order the numpy path draws it (``run``); and the log and summary of ``simulate_batch``
 (``finish``; the summary through ``RunSummary.from_engine``, the same keys as the numpy
 path's accumulator). The numpy path stays the readable reference;
-``test/integration/test_c_engine.py`` holds the engine to 1e-9 on the ``paper`` and
-``tuned`` scenarios and on runs where the safety filter of ``saturation`` acts.
+``test/integration/test_c_engine.py`` holds the engine to 1e-9 on the ``paper``, ``tuned``
+and ``general`` scenarios and on runs where the safety filter of ``saturation`` acts.
 
 What is compiled, each beside the reference it mirrors:
 
 - ``axis`` = ``iblf.axis_terms`` on floats (``_pieces``, ``_T``, ``_rho_bar_partials_from``);
 - ``step`` = ``IblfController.step`` for one robot, including the barrier-first allocation,
-  the brakes, the tracking yield and the push-back of ``saturation``;
+  the brakes, the tracking yield and the push-back of ``saturation``, with either basis
+  (``nn.basis`` rbf: ``RBFNetwork``; structured: ``StructuredBasis``, the ``general``
+  preset);
 - ``accel`` / the RK4 loop = ``RRPDynamics._accel`` and ``integrator.rk4_hold``.
 
 Supported: the RRP arm and the iBLF law (the baselines run on the numpy path), any reference
@@ -44,6 +48,7 @@ import numpy as np
 from ibnlf_ros.core import saturation
 from ibnlf_ros.core.kinematics import make_kinematics
 from ibnlf_ros.core.rbf import RBFNetwork
+from ibnlf_ros.core.structured import StructuredBasis
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
@@ -98,9 +103,6 @@ def unsupported(sc, law: str = 'iblf') -> str | None:
         return f'the compiled engine runs law iblf only, got {law!r}'
     if sc.controller['robot'] != 'rrp':
         return f'the compiled engine is RRP only, got robot {sc.controller["robot"]!r}'
-    basis = sc.controller_params.nn.basis
-    if basis != 'rbf':
-        return f'the compiled engine has the RBF basis only, got nn.basis {basis!r}'
     if PlantConfig(sc.plant).payload_step_time >= 0.0:
         return 'the compiled engine has no payload step'
     center = sc.controller_params.box_center
@@ -115,9 +117,10 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
             track: int | None = None, step_disturbance=None) -> SimpleNamespace:
     """Check what is supported and pack what the kernels read and write (the state of the
     run: ``run`` advances it, ``finish`` turns it into the log): the constants as the records
-    ``params`` (``clib.IblfParams``), ``plant`` (``clib.PlantParams``) and ``net``
-    (``clib.RbfLayout``, pointing into ``ck``, ``ck2``, ``kidx``, ``fidx``, ``fval`` and
-    ``fcount``, which it keeps alive), the state and the outputs as arrays."""
+    ``params`` (``clib.IblfParams``), ``plant`` (``clib.PlantParams``) and the network:
+    ``net`` (``clib.RbfLayout``, pointing into arrays the record keeps alive) for nn.basis
+    rbf, or ``lattice`` (``clib.StructuredLayout``) for nn.basis structured, the other None;
+    the state and the outputs as arrays."""
     from . import clib
     if drop_every or delay_steps:
         raise NotImplementedError('the compiled engine has no lost states or delays')
@@ -148,15 +151,28 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
     if kin.l1 != dyn.l1:
         raise NotImplementedError(f'the compiled engine assumes the plant l1 ({dyn.l1}) of the '
                                   f'controller ({kin.l1})')
-    rbf = RBFNetwork(p.nn)
-    layout = rbf.layout()
-    ck, ck2 = layout.centres, layout.centres_sq
-    kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count at all
-    factored, fidx, fval, fcount = factor_centres(ck, kidx)
-    nodes = p.nn.nodes
-    net = clib.RbfLayout.of(nodes=nodes, centres=ck, centres_sq=ck2, kidx=kidx, nk=kidx.size,
-                            factored=int(factored), fidx=fidx, fcols=fidx.shape[1], fval=fval,
-                            fwidth=fval.shape[1], fcount=fcount)
+    if p.nn.basis == 'rbf':
+        rbf = RBFNetwork(p.nn)
+        layout = rbf.layout()
+        ck, ck2 = layout.centres, layout.centres_sq
+        kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count
+        factored, fidx, fval, fcount = factor_centres(ck, kidx)
+        nodes = p.nn.nodes
+        net = clib.RbfLayout.of(nodes=nodes, centres=ck, centres_sq=ck2, kidx=kidx,
+                                nk=kidx.size, factored=int(factored), fidx=fidx,
+                                fcols=fidx.shape[1], fval=fval, fwidth=fval.shape[1],
+                                fcount=fcount)
+        lattice, scale = None, layout.scale
+    else:                        # the structured basis: S = g(x) (x) v(Z, dq)
+        lay = StructuredBasis(p.nn, kin.n).layout()
+        nodes = lay.size
+        lattice = clib.StructuredLayout.of(
+            lattice=lay.lattice, centres_x1=lay.centres[0], centres_x2=lay.centres[1],
+            centres_x3=lay.centres[2], inv_width=lay.inv_width,
+            inv_acceleration=lay.inv_acceleration, inv_velocity=lay.inv_velocity,
+            inv_friction=lay.inv_friction, factor_limit=lay.factor_limit,
+            n_joints=lay.n_joints, factors=lay.factors, size=lay.size)
+        net, scale = None, np.zeros(12)         # input_scale: the RBF's only
     b_decel, b_gain, b_zone, b_stiff = saturation.brake_parameters(p.effort_limit,
                                                                    p.safety_mass, p.kc)
     r_min, k_decel, k_gain, k_stiff = saturation.keep_out_parameters(p.effort_limit,
@@ -168,7 +184,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         keep_decel=k_decel, keep_gain=k_gain, keep_stiffness=k_stiff,
         keep_zone=saturation.KEEP_OUT_ZONE, spin_speed=saturation.spin_speed(p.effort_limit),
         spin_gain=saturation.SPIN_GAIN, max_adaptation_dt=p.max_adaptation_dt,
-        input_scale=layout.scale)
+        input_scale=scale)
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
@@ -200,8 +216,8 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         W=np.full((n, 3, nodes), float(p.weight_initial)),
         p_hat=np.tile(p.p_hat_initial, (n, 1)), S_prev=np.zeros((n, nodes)),
         om_prev=np.zeros((n, 3)), dp_prev=np.zeros((n, 3)), active=np.zeros(n, dtype=np.bool_),
-        m3s=m3s, params=params, plant=plant, net=net, ck=ck, ck2=ck2, kidx=kidx,
-        factored=factored, fidx=fidx, fval=fval, fcount=fcount, refs=refs, d=d, t_on=t_on,
+        m3s=m3s, params=params, plant=plant, net=net, lattice=lattice, refs=refs, d=d,
+        t_on=t_on,
         t_off=t_off, dist_start=float(dist_start), late_from=sc.duration - 4.0,
         sums=np.zeros((2, n, 3)),
         peaks=np.zeros((6, n, 3)), counts=np.zeros((2, n), dtype=np.int64),

@@ -23,10 +23,10 @@ The compiler is ``$IBNLF_CC``, else ``$CC``, else ``cc`` or ``gcc``, with ``-O2 
 the results match the numpy path to 1e-9). Without one the engine raises
 ``CompilerNotFoundError`` naming what it looked for.
 
-The constants of a run go to the kernels as three named records, ``ctypes.Structure``s
+The constants of a run go to the kernels as named records, ``ctypes.Structure``s
 mirroring the C structs of the same names in ``engine.c`` field for field: ``IblfParams``
-(the controller), ``PlantParams`` (the simulated arm) and ``RbfLayout`` (the network's
-centres). ``batch.prepare`` fills them by name (``Record.of``). The library exports the
+(the controller), ``PlantParams`` (the simulated arm), ``RbfLayout`` (the RBF network's
+centres) and ``StructuredLayout`` (the structured basis, from ``StructuredBasis.layout()``). ``batch.prepare`` fills them by name (``Record.of``). The library exports the
 compiler's ``sizeof`` and ``offsetof`` of every field; ``library()`` checks the Structures
 against them on load (``layout_mismatches``) and refuses a library that disagrees.
 """
@@ -42,8 +42,8 @@ from pathlib import Path
 
 __all__ = ['CompilerNotFoundError', 'CompileError', 'LayoutError', 'library', 'library_path',
            'available', 'block', 'build_packaged', 'loaded_from', 'FLAGS', 'SOURCE',
-           'PACKAGED', 'IblfParams', 'PlantParams', 'RbfLayout', 'RECORDS', 'c_layout',
-           'layout_mismatches']
+           'PACKAGED', 'IblfParams', 'PlantParams', 'RbfLayout', 'StructuredLayout', 'RECORDS',
+           'c_layout', 'layout_mismatches']
 
 SOURCE = Path(__file__).with_name('engine.c')
 PACKAGED = Path(__file__).with_name('libibnlf_engine.so')     # built with the package
@@ -90,8 +90,10 @@ class Record(ctypes.Structure):
             v = values[name]
             if issubclass(kind, ctypes.Array):
                 import numpy as np
-                seq = np.broadcast_to(np.asarray(v, dtype=float), (kind._length_,))
-                getattr(r, name)[:] = [float(x) for x in seq]
+                whole = kind._type_ is _I64          # a per-axis count
+                seq = np.broadcast_to(np.asarray(v, dtype=np.int64 if whole else float),
+                                      (kind._length_,))
+                getattr(r, name)[:] = [int(x) if whole else float(x) for x in seq]
             elif kind is _P:
                 setattr(r, name, _ptr(v))
                 keep.append(v)
@@ -131,7 +133,17 @@ class RbfLayout(Record):
                 ('fval', _P), ('fwidth', _I64), ('fcount', _P)]
 
 
-RECORDS = (IblfParams, PlantParams, RbfLayout)   # engine.c's record numbers 0, 1, 2
+class StructuredLayout(Record):
+    """The structured basis (``StructuredBasis.layout()``): engine.c's StructuredLayout."""
+
+    _fields_ = [('lattice', _I64 * 3), ('centres_x1', _P), ('centres_x2', _P),
+                ('centres_x3', _P), ('inv_width', _D * 3), ('inv_acceleration', _D),
+                ('inv_velocity', _D), ('inv_friction', _D), ('factor_limit', _D),
+                ('n_joints', _I64), ('factors', _I64), ('size', _I64)]
+
+
+# engine.c's record numbers 0, 1, 2, 3
+RECORDS = (IblfParams, PlantParams, RbfLayout, StructuredLayout)
 
 
 def compiler() -> str:
@@ -295,6 +307,7 @@ def _declare(lib) -> None:
     f.restype = ctypes.c_int
     f.argtypes = ([_I64] * 5 + [_P] * 10 + [ctypes.POINTER(IblfParams),
                                             ctypes.POINTER(RbfLayout),
+                                            ctypes.POINTER(StructuredLayout),
                                             ctypes.POINTER(PlantParams)]
                   + [_P] * 6 + [_D] * 2 + [_P] * 5 + [_I64] * 3 + [_P] * 2 + [_I64] * 2)
     lib.ibnlf_record_size.restype = ctypes.c_size_t
@@ -372,8 +385,9 @@ def block(st, k0: int, nb: int, nq, nv) -> None:
     track = -1 if st.track is None else int(st.track)
     common = (_ptr(st.q), _ptr(st.dq), _ptr(st.tau), _ptr(st.W), _ptr(st.p_hat),
               _ptr(st.S_prev), _ptr(st.om_prev), _ptr(st.dp_prev), _ptr(st.active),
-              _ptr(st.m3s), ctypes.byref(st.params), ctypes.byref(st.net),
-              ctypes.byref(st.plant), _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d),
+              _ptr(st.m3s), ctypes.byref(st.params),
+              None if st.net is None else ctypes.byref(st.net),
+              None if st.lattice is None else ctypes.byref(st.lattice), ctypes.byref(st.plant), _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d),
               _ptr(st.t_on), _ptr(st.t_off), st.dist_start, st.late_from, _ptr(st.sums),
               _ptr(st.peaks), _ptr(st.counts), _ptr(st.rec), _ptr(st.rec_flags),
               st.rec.shape[1], int(st.record), track, _ptr(st.track_out), _ptr(st.status))
@@ -399,5 +413,5 @@ def block(st, k0: int, nb: int, nq, nv) -> None:
         if isinstance(rc, BaseException):
             raise rc
     if any(rc != 0 for rc in rcs):
-        raise MemoryError(f'the C engine could not allocate its scratch of '
-                          f'{st.fval.size} doubles (status {rcs}, expected 0)')
+        raise MemoryError(f'the C engine could not allocate its scratch (status {rcs}, '
+                          f'expected 0)')

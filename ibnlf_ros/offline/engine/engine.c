@@ -6,18 +6,22 @@
  *   fk_jac      = RRPKinematics: forward kinematics and Jacobian
  *   accel       = RRPDynamics._accel, LDL^T with M23 = 0
  *   rk4         = integrator.rk4_hold for one arm
- *   step        = IblfController.step for one robot: the adaptation, the RBF layer, the
- *                 barrier-first allocation, the brakes, the tracking yield, the push-back
+ *   step        = IblfController.step for one robot: the adaptation, the NN layer (the RBF
+ *                 or the structured basis), the barrier-first allocation, the brakes, the
+ *                 tracking yield, the push-back
+ *   structured_factors = StructuredBasis's scalar path: the per-axis Gaussians and v
  *   ibnlf_block = samples k0 .. k0 + nsteps - 1 for every robot
  * Compiled by clib.py (beside this file) with the C compiler (-O2, no -ffast-math: IEEE
  * semantics as numpy's) and called through ctypes. Arrays are C-contiguous doubles, int64
  * and bools as one byte (numpy's bool_), in the shapes batch.prepare gives them.
  *
- * The constants of a run come as three named records, each mirrored field for field by a
+ * The constants of a run come as named records, each mirrored field for field by a
  * ctypes.Structure of the same name in clib.py and filled by name in batch.prepare:
  *   IblfParams  the controller's gains, limits and safety-filter constants
  *   PlantParams the simulated arm's model, its effort clip and its integrator
- *   RbfLayout   the network's centres and their factored form
+ *   RbfLayout   the RBF network's centres and their factored form (nn.basis rbf)
+ *   StructuredLayout the structured basis's lattice and factor scales (nn.basis structured,
+ *               StructuredBasis.layout())
  * ibnlf_record_size / ibnlf_record_field export the compiler's layout of each (sizeof and
  * offsetof of every field) so that clib checks its Structures against it on load, and
  * test/integration/test_c_engine.py asserts they agree: a field added on one side only cannot go unseen.
@@ -82,8 +86,27 @@ typedef struct {
     const i64 *fcount;          /* (nk,) how many distinct values each input has */
 } RbfLayout;
 
+/* The structured basis S = g(x) (x) v(Z, dq) of ibnlf_ros/core/structured.py (docs/derivations.md
+ * (D4)), as StructuredBasis.layout() gives it: per position axis i the lattice centres and
+ * 1 / (width spacing); node (a, b, c) times factor k is entry ((a n2 + b) n3 + c) factors + k
+ * of S. The RRP arm: 3 joints, factors = 19. */
+typedef struct {
+    i64 lattice[3];             /* nodes per position axis n1, n2, n3 */
+    const double *centres_x1;   /* (n1,) the centres on x1 [m] */
+    const double *centres_x2;   /* (n2,) on x2 */
+    const double *centres_x3;   /* (n3,) on x3 */
+    double inv_width[3];        /* 1 / (lattice_width spacing) per axis [1/m]; 0: one node */
+    double inv_acceleration;    /* 1 / a_s [s^2/m] */
+    double inv_velocity;        /* 1 / v_s [s/m] */
+    double inv_friction;        /* 1 / eps_f [s/rad, s/m] */
+    double factor_limit;        /* clip every factor to +-this; 0: no clip */
+    i64 n_joints;               /* n: the tanh(dq / eps_f) factors */
+    i64 factors;                /* m = 16 + n */
+    i64 size;                   /* l = n1 n2 n3 m */
+} StructuredLayout;
+
 /* The layout the compiler gave the records, for clib's check: record 0 IblfParams, 1
- * PlantParams, 2 RbfLayout. ibnlf_record_size is its sizeof (0 for no such record);
+ * PlantParams, 2 RbfLayout, 3 StructuredLayout. ibnlf_record_size is its sizeof (0 for no such record);
  * ibnlf_record_field names field k and gives its offsetof and sizeof, NULL past the last. */
 typedef struct {
     const char *name;
@@ -110,11 +133,19 @@ static const FieldInfo LAYOUT_FIELDS[] = {
     FIELD(RbfLayout, kidx), FIELD(RbfLayout, nk), FIELD(RbfLayout, factored),
     FIELD(RbfLayout, fidx), FIELD(RbfLayout, fcols), FIELD(RbfLayout, fval),
     FIELD(RbfLayout, fwidth), FIELD(RbfLayout, fcount), {NULL, 0, 0}};
+static const FieldInfo STRUCTURED_FIELDS[] = {
+    FIELD(StructuredLayout, lattice), FIELD(StructuredLayout, centres_x1),
+    FIELD(StructuredLayout, centres_x2), FIELD(StructuredLayout, centres_x3),
+    FIELD(StructuredLayout, inv_width), FIELD(StructuredLayout, inv_acceleration),
+    FIELD(StructuredLayout, inv_velocity), FIELD(StructuredLayout, inv_friction),
+    FIELD(StructuredLayout, factor_limit), FIELD(StructuredLayout, n_joints),
+    FIELD(StructuredLayout, factors), FIELD(StructuredLayout, size), {NULL, 0, 0}};
 #undef FIELD
 
-static const FieldInfo *const RECORD_FIELDS[] = {PARAMS_FIELDS, PLANT_FIELDS, LAYOUT_FIELDS};
+static const FieldInfo *const RECORD_FIELDS[] = {PARAMS_FIELDS, PLANT_FIELDS, LAYOUT_FIELDS,
+                                                 STRUCTURED_FIELDS};
 static const size_t RECORD_SIZES[] = {sizeof(IblfParams), sizeof(PlantParams),
-                                      sizeof(RbfLayout)};
+                                      sizeof(RbfLayout), sizeof(StructuredLayout)};
 #define N_RECORDS ((i64)(sizeof(RECORD_SIZES) / sizeof(RECORD_SIZES[0])))
 
 size_t ibnlf_record_size(i64 record)
@@ -286,23 +317,97 @@ static void rk4(double *q, double *dq, const double *tau, double dt, double m3,
     }
 }
 
+/* StructuredBasis._one up to g (x) v: the normalised Gaussians of each position axis into
+ * g[0 .. n1 + n2 + n3 - 1] (axis by axis), each exp(min u^2 - u^2) / sum with u = (x_i - c)
+ * inv_width_i, and the factors v (m,) = [1, dalpha / a_s, vec(dx alpha^T) / v_s^2, dx / v_s,
+ * tanh(dq / eps_f)], clipped to +-factor_limit when that is > 0. */
+static void structured_factors(const StructuredLayout *L, const double *Z, const double *dq,
+                               double *g, double *v)
+{
+    const double *cs[3] = {L->centres_x1, L->centres_x2, L->centres_x3};
+    double *ga = g;
+    for (int i = 0; i < 3; i++) {
+        i64 n = L->lattice[i];
+        double k = L->inv_width[i], lo = 0.0;
+        for (i64 c = 0; c < n; c++) {
+            double u = (Z[i] - cs[i][c]) * k;
+            ga[c] = u * u;
+            if (c == 0 || ga[c] < lo)
+                lo = ga[c];
+        }
+        double s = 0.0;
+        for (i64 c = 0; c < n; c++) {
+            ga[c] = exp(lo - ga[c]);
+            s += ga[c];
+        }
+        for (i64 c = 0; c < n; c++)
+            ga[c] = ga[c] / s;
+        ga += n;
+    }
+    const double *dx = Z + 3, *al = Z + 6, *da = Z + 9;
+    double ivv = L->inv_velocity * L->inv_velocity;
+    i64 f = 0;
+    v[f++] = 1.0;
+    for (int j = 0; j < 3; j++)
+        v[f++] = da[j] * L->inv_acceleration;
+    for (int j = 0; j < 3; j++)
+        for (int kk = 0; kk < 3; kk++)
+            v[f++] = (dx[j] * al[kk]) * ivv;
+    for (int j = 0; j < 3; j++)
+        v[f++] = dx[j] * L->inv_velocity;
+    for (i64 j = 0; j < L->n_joints; j++)
+        v[f++] = tanh(dq[j] * L->inv_friction);
+    if (L->factor_limit > 0.0)
+        for (i64 j = 0; j < f; j++)
+            v[j] = pmin(pmax(v[j], -L->factor_limit), L->factor_limit);
+}
+
+/* One entry j of the NN layer with its value sj: the Euler step of (22) on W[.][j] (with S[j]
+ * still the previous sample's S), then |W|^2 and W^T S accumulated and S[j] = sj; the same
+ * operations in the same order for either basis. */
+static inline void nn_entry(i64 j, double sj, int upd, const double *fw, const double *ho,
+                            double *W0, double *W1, double *W2, double *S, double *acc,
+                            double *ws)
+{
+    double w0 = W0[j], w1 = W1[j], w2 = W2[j];
+    if (upd) {
+        w0 = w0 * fw[0];
+        w0 = w0 - ho[0] * S[j];
+        w1 = w1 * fw[1];
+        w1 = w1 - ho[1] * S[j];
+        w2 = w2 * fw[2];
+        w2 = w2 - ho[2] * S[j];
+        W0[j] = w0;
+        W1[j] = w1;
+        W2[j] = w2;
+    }
+    acc[0] += w0 * w0;
+    acc[1] += w1 * w1;
+    acc[2] += w2 * w2;
+    S[j] = sj;
+    ws[0] += w0 * sj;
+    ws[1] += w1 * sj;
+    ws[2] += w2 * sj;
+}
+
 /* The per-robot outputs of one step (xo, zo, omo, txo, mo, so of _block, and wn) */
 typedef struct {
     double x[3], z[3], om[3], tx[3], margin[3], shortfall[3], wn[3];
 } StepOut;
 
-/* IblfController.step for robot i (batch semantics) with the controller P, the network net
- * (same[j]: node j's centre indices are node j-1's) and the arm's l1. flags: saturated,
+/* IblfController.step for robot i (batch semantics) with the controller P, the NN (the
+ * structured basis lat, or when lat is NULL the RBF network net; same[j]: RBF node j's centre
+ * indices are node j-1's) and the arm's l1. E is the scratch of either layer. flags: saturated,
  * violation, limited (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the
  * numpy path). */
 static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                  const double *dxd, const double *ddxd, double h, double *Wi, double *p_hat,
                  double *S, double *om_prev, double *dp_prev, u8 *active, const IblfParams *P,
-                 const RbfLayout *net, const u8 *same, double l1, double *tau, StepOut *o,
-                 double *E, int *flags)
+                 const RbfLayout *net, const StructuredLayout *lat, const u8 *same, double l1,
+                 double *tau, StepOut *o, double *E, int *flags)
 {
     const double *kc = P->kc, *lim = P->effort_limit;
-    const i64 nodes = net->nodes;
+    const i64 nodes = lat != NULL ? lat->size : net->nodes;
     double *ph = p_hat + 3 * i, *omp = om_prev + 3 * i, *dpp = dp_prev + 3 * i;
     double *wn = o->wn;
     /* forward Euler of (22)-(23) with the previous derivative. The weights are updated in
@@ -344,68 +449,67 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
         Z[6 + a] = alpha[a];
         Z[9 + a] = dal[a];
     }
-    double zz = 0.0;
-    for (int m = 0; m < 12; m++) {
-        zk[m] = Z[m] * P->input_scale[m];
-        zz += zk[m] * zk[m];
-    }
-    if (net->factored) {
-        /* exp(-sum_m u_m^2) = prod_m exp(-u_m^2): one exp per distinct centre value */
-        for (i64 mm = 0; mm < net->nk; mm++) {
-            i64 m = net->kidx[mm];
-            for (i64 v = 0; v < net->fcount[mm]; v++) {
-                double u = zk[m] - net->fval[mm * net->fwidth + v];
-                E[mm * net->fwidth + v] = exp(-(u * u));
-            }
-        }
-    }
-    double ws0 = 0.0, ws1 = 0.0, ws2 = 0.0, acc0 = 0.0, acc1 = 0.0, acc2 = 0.0;
+    double acc[3] = {0.0, 0.0, 0.0}, ws[3] = {0.0, 0.0, 0.0};
     double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
-    double sj = 1.0;
-    for (i64 j = 0; j < nodes; j++) {
-        double w0 = W0[j], w1 = W1[j], w2 = W2[j];
-        if (upd) {                          /* S[j] is still the previous sample's S */
-            w0 = w0 * fw[0];
-            w0 = w0 - ho[0] * S[j];
-            w1 = w1 * fw[1];
-            w1 = w1 - ho[1] * S[j];
-            w2 = w2 * fw[2];
-            w2 = w2 - ho[2] * S[j];
-            W0[j] = w0;
-            W1[j] = w1;
-            W2[j] = w2;
-        }
-        acc0 += w0 * w0;
-        acc1 += w1 * w1;
-        acc2 += w2 * w2;
-        if (net->factored) {
-            /* a node whose centre repeats the previous node's has its product, bit for bit
-               (the literal layout: one product for all nodes) */
-            if (j == 0 || !same[j]) {
-                const i64 *fj = net->fidx + j * net->fcols;
-                sj = 1.0;
-                for (i64 mm = 0; mm < net->nk; mm++)
-                    sj *= E[mm * net->fwidth + fj[mm]];
+    if (lat != NULL) {
+        /* S = g (x) v: node (a, b, c) is (g1_a g2_b) g3_c, entry j = node m + k is it times v_k */
+        const i64 n1 = lat->lattice[0], n2 = lat->lattice[1], n3 = lat->lattice[2];
+        const i64 m = lat->factors;
+        double *g1 = E, *g2 = E + n1, *g3 = E + n1 + n2, *v = E + n1 + n2 + n3;
+        structured_factors(lat, Z, dqm, E, v);
+        i64 j = 0;
+        for (i64 a = 0; a < n1; a++)
+            for (i64 b = 0; b < n2; b++) {
+                double gab = g1[a] * g2[b];
+                for (i64 c = 0; c < n3; c++) {
+                    double gp = gab * g3[c];
+                    for (i64 k = 0; k < m; k++, j++)
+                        nn_entry(j, gp * v[k], upd, fw, ho, W0, W1, W2, S, acc, ws);
+                }
             }
-        } else {
-            double dot = 0.0;
-            const double *ckj = net->centres + j * 12;
+    } else {
+        double zz = 0.0;
+        for (int m = 0; m < 12; m++) {
+            zk[m] = Z[m] * P->input_scale[m];
+            zz += zk[m] * zk[m];
+        }
+        if (net->factored) {
+            /* exp(-sum_m u_m^2) = prod_m exp(-u_m^2): one exp per distinct centre value */
             for (i64 mm = 0; mm < net->nk; mm++) {
                 i64 m = net->kidx[mm];
-                dot += zk[m] * ckj[m];
+                for (i64 v = 0; v < net->fcount[mm]; v++) {
+                    double u = zk[m] - net->fval[mm * net->fwidth + v];
+                    E[mm * net->fwidth + v] = exp(-(u * u));
+                }
             }
-            double d2 = zz - 2.0 * dot + net->centres_sq[j];
-            sj = exp(-pmax(d2, 0.0));
         }
-        S[j] = sj;
-        ws0 += w0 * sj;
-        ws1 += w1 * sj;
-        ws2 += w2 * sj;
+        double sj = 1.0;
+        for (i64 j = 0; j < nodes; j++) {
+            if (net->factored) {
+                /* a node whose centre repeats the previous node's has its product, bit for
+                   bit (the literal layout: one product for all nodes) */
+                if (j == 0 || !same[j]) {
+                    const i64 *fj = net->fidx + j * net->fcols;
+                    sj = 1.0;
+                    for (i64 mm = 0; mm < net->nk; mm++)
+                        sj *= E[mm * net->fwidth + fj[mm]];
+                }
+            } else {
+                double dot = 0.0;
+                const double *ckj = net->centres + j * 12;
+                for (i64 mm = 0; mm < net->nk; mm++) {
+                    i64 m = net->kidx[mm];
+                    dot += zk[m] * ckj[m];
+                }
+                double d2 = zz - 2.0 * dot + net->centres_sq[j];
+                sj = exp(-pmax(d2, 0.0));
+            }
+            nn_entry(j, sj, upd, fw, ho, W0, W1, W2, S, acc, ws);
+        }
     }
-    wn[0] = sqrt(acc0);
-    wn[1] = sqrt(acc1);
-    wn[2] = sqrt(acc2);
-    double ws[3] = {ws0, ws1, ws2};
+    wn[0] = sqrt(acc[0]);
+    wn[1] = sqrt(acc[1]);
+    wn[2] = sqrt(acc[2]);
     double *tx = o->tx;
     double tw[3];
     for (int a = 0; a < 3; a++) {
@@ -528,31 +632,39 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
 }
 
 /* _block: samples k0 .. k0 + nsteps - 1 for every robot; status[i] = k + 1 where robot i
- * diverged. The controller P, the network net and the plant pl are the records above; m3s
+ * diverged. The controller P, the NN (the structured basis lat, or when lat is NULL the RBF
+ * network net; net may be NULL with lat) and the plant pl are the records above; m3s
  * (n,) is each robot's payload mass m3. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3);
- * W (n, 3, nodes); S_prev (n, nodes); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
+ * W (n, 3, l); S_prev (n, l), l = lat->size or net->nodes; refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
  * 3); dist (n, 3), t_on, t_off (n,); sums (2, n, 3); peaks (6, n, 3); counts (2, n); rec
  * (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out (2, steps + 1, 3). Runs robots
  * i0 .. i1 - 1; returns -1 when out of memory. */
 int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, double *dq,
                 double *tau, double *W, double *p_hat, double *S_prev, double *om_prev,
                 double *dp_prev, u8 *active, const double *m3s, const IblfParams *P,
-                const RbfLayout *net, const PlantParams *pl, const double *refs,
+                const RbfLayout *net, const StructuredLayout *lat, const PlantParams *pl,
+                const double *refs,
                 const double *noise_q, const double *noise_v, const double *dist,
                 const double *t_on, const double *t_off, double dist_start, double late_from,
                 double *sums, double *peaks, i64 *counts, double *rec, u8 *rec_flags,
                 i64 rec_k, i64 record, i64 track, double *track_out, i64 *status, i64 i0,
                 i64 i1)
 {
-    const i64 nodes = net->nodes, nk = net->nk, fcols = net->fcols, fwidth = net->fwidth;
-    const i64 *fidx = net->fidx;
+    const int rbf = lat == NULL;
+    const i64 nodes = rbf ? net->nodes : lat->size;
+    const i64 nk = rbf ? net->nk : 0, fcols = rbf ? net->fcols : 0;
+    const i64 fwidth = rbf ? net->fwidth : 0;
+    const i64 *fidx = rbf ? net->fidx : NULL;
     double dt = dt_ns * 1e-9;
     double dtf = pl->dt;                    /* the plant's dt: arm.t = k dt */
     const double *kc = P->kc;
-    /* the factored layer's exponentials, private to this call (callers run robot ranges
-       i0 .. i1 - 1 in parallel threads) */
+    /* the layer's scratch, private to this call (callers run robot ranges i0 .. i1 - 1 in
+       parallel threads): the factored RBF layer's exponentials, or the structured basis's
+       per-axis Gaussians and factors */
     i64 frows = nk > 0 ? nk : 1;
-    double *E = malloc(sizeof(double) * (size_t)(frows * (fwidth > 0 ? fwidth : 1)));
+    i64 scratch = rbf ? frows * (fwidth > 0 ? fwidth : 1)
+                      : lat->lattice[0] + lat->lattice[1] + lat->lattice[2] + lat->factors;
+    double *E = malloc(sizeof(double) * (size_t)scratch);
     u8 *same = malloc((size_t)(nodes > 0 ? nodes : 1));
     if (E == NULL || same == NULL) {
         free(E);
@@ -560,7 +672,7 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
         return -1;
     }
     for (i64 j = 0; j < nodes; j++)
-        same[j] = j > 0 && net->factored
+        same[j] = j > 0 && rbf && net->factored
                   && memcmp(fidx + j * fcols, fidx + (j - 1) * fcols,
                             sizeof(i64) * (size_t)fcols) == 0;
     for (i64 i = i0; i < i1; i++) {
@@ -582,8 +694,8 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
                 h = pmin(dt, P->max_adaptation_dt);
             const double *rk = refs + k * 9;
             step(i, qm, dqm, rk, rk + 3, rk + 6, h, W + i * 3 * nodes, p_hat,
-                 S_prev + i * nodes, om_prev, dp_prev, active, P, net, same, pl->l1, taui, &o,
-                 E, flags);
+                 S_prev + i * nodes, om_prev, dp_prev, active, P, net, lat, same, pl->l1, taui,
+                 &o, E, flags);
             /* summary: the true position at t_k */
             fk_jac(qi, pl->l1, xt, Jt);
             int anyv = 0;
