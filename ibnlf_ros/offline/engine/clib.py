@@ -26,9 +26,10 @@ the results match the numpy path to 1e-9). Without one the engine raises
 The constants of a run go to the kernels as named records, ``ctypes.Structure``s
 mirroring the C structs of the same names in ``engine.c`` field for field: ``IblfParams``
 (the controller), ``PlantParams`` (the simulated arm), ``RbfLayout`` (the RBF network's
-centres) and ``StructuredLayout`` (the structured basis, from ``StructuredBasis.layout()``). ``batch.prepare`` fills them by name (``Record.of``). The library exports the
-compiler's ``sizeof`` and ``offsetof`` of every field; ``library()`` checks the Structures
-against them on load (``layout_mismatches``) and refuses a library that disagrees.
+centres) and ``StructuredLayout`` (the structured basis, from ``StructuredBasis.layout()``).
+``batch.prepare`` fills them by name (``Record.of``). The library exports the compiler's
+``sizeof`` and ``offsetof`` of every field; ``library()`` checks the Structures against them
+on load (``layout_mismatches``) and refuses a library that disagrees.
 """
 
 from __future__ import annotations
@@ -387,7 +388,8 @@ def block(st, k0: int, nb: int, nq, nv) -> None:
               _ptr(st.S_prev), _ptr(st.om_prev), _ptr(st.dp_prev), _ptr(st.active),
               _ptr(st.m3s), ctypes.byref(st.params),
               None if st.net is None else ctypes.byref(st.net),
-              None if st.lattice is None else ctypes.byref(st.lattice), ctypes.byref(st.plant), _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d),
+              None if st.lattice is None else ctypes.byref(st.lattice), ctypes.byref(st.plant),
+              _ptr(st.refs), _ptr(nq), _ptr(nv), _ptr(st.d),
               _ptr(st.t_on), _ptr(st.t_off), st.dist_start, st.late_from, _ptr(st.sums),
               _ptr(st.peaks), _ptr(st.counts), _ptr(st.rec), _ptr(st.rec_flags),
               st.rec.shape[1], int(st.record), track, _ptr(st.track_out), _ptr(st.status))
