@@ -453,6 +453,88 @@ def bench_fast(quick: bool) -> dict:
     return {'batched': batched, 'simulate_paper_whole_process': whole}
 
 
+# -- 6c. the general preset (the structured basis): the node's step and the engines ---------
+
+def _closed_loop_inputs(sc):
+    """(q, dq, x_ref, dx_ref, ddx_ref) per sample of a closed loop of ``sc``, measured as the
+    controller saw them (the C engine records them; numpy without a compiler)."""
+    from ibnlf_ros.offline.simulate import choose_engine, simulate
+    log = simulate(sc, engine=choose_engine(sc)[0])
+    xd, dxd, ddxd = sc.make_reference().sample(log['t'])
+    return log['q'], log['dq'], np.asarray(xd), np.asarray(dxd), np.asarray(ddxd)
+
+
+def bench_general(quick: bool) -> dict:
+    """The node's step (``IblfController.step`` on one robot, 1-D inputs as the node passes
+    them) with ``general`` beside ``tuned``'s, interleaved sample by sample along each
+    preset's own closed loop from the paper's start (replayed: the controller goes through
+    the states of that run, transient and tracking). Then the C engine beside the numpy path
+    on ``general``: one robot (``simulate``) and a study-like batch."""
+    from ibnlf_ros.core.controller import IblfController
+    from ibnlf_ros.offline.engine.batch import simulate_batch_fast
+    from ibnlf_ros.offline.montecarlo import sample_initial_states
+    from ibnlf_ros.offline.simulate import simulate, simulate_batch
+    from ibnlf_ros.scenario import load_scenario
+    dur = 1.0 if quick else 4.0
+    names = ('general', 'tuned')
+    loops, times = {}, {}
+    for name in names:
+        sc = load_scenario(name, dur)
+        loops[name] = (IblfController(sc.controller_params), _closed_loop_inputs(sc))
+        times[name] = []
+    steps = loops['general'][1][0].shape[0]
+    for k in range(steps):                   # interleaved: both see the same machine state
+        for name in names:
+            c, (q, dq, xd, dxd, ddxd) = loops[name]
+            t0 = time.perf_counter()
+            c.step(q[k], dq[k], xd[k], dxd[k], ddxd[k], 0.001 if k else 0.0)
+            times[name].append(time.perf_counter() - t0)
+    g, t = stats(times['general']), stats(times['tuned'])
+    p = load_scenario('general').controller_params
+    step = {'general': g, 'tuned': t, 'ratio_general_to_tuned': g['median_us'] / t['median_us'],
+            'general_features': p.nn.feature_count(), 'tuned_nodes':
+            load_scenario('tuned').controller_params.nn.nodes, 'sim_seconds': dur,
+            'target_general_median_us': 100.0}
+    # the engines on general: one robot as simulate runs it, then a batch as a study chunk
+    sim_s = 0.5 if quick else 2.0
+    sc = load_scenario('general', sim_s)
+    simulate(sc.with_duration(0.01), engine='c')           # build or load the library
+    c_runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        simulate(sc, engine='c')
+        c_runs.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    simulate(sc, engine='numpy')
+    numpy_one = time.perf_counter() - t0
+    n = 16
+    bsc = load_scenario('general', 0.25 if quick else 1.0)
+    q0, pay, _ = sample_initial_states(bsc, n, seed=0)
+    args = (bsc, q0, np.zeros_like(q0), pay)
+    cb = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        simulate_batch_fast(*args, record=False)
+        cb.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    simulate_batch(*args, record=False)
+    numpy_batch = time.perf_counter() - t0
+    one_steps = round(sim_s / 0.001) + 1
+    batch_steps = n * (round(bsc.duration / 0.001) + 1)
+    c1, cbm = float(np.median(c_runs)), float(np.median(cb))
+    engines = {
+        'one_robot': {'sim_seconds': sim_s, 'c_s': c_runs, 'numpy_s': numpy_one,
+                      'c_robot_steps_per_second': one_steps / c1,
+                      'numpy_robot_steps_per_second': one_steps / numpy_one,
+                      'ratio_c_to_numpy': numpy_one / c1},
+        'batch': {'robots': n, 'sim_seconds': bsc.duration, 'c_s': cb, 'numpy_s': numpy_batch,
+                  'c_robot_steps_per_second': batch_steps / cbm,
+                  'numpy_robot_steps_per_second': batch_steps / numpy_batch,
+                  'ratio_c_to_numpy': numpy_batch / cbm},
+        'target_ratio_c_to_numpy': 10.0}
+    return {'node_step': step, 'engines': engines}
+
+
 # -- 7. the recorder's write path, beside the raw mcap writer ---------------------------------
 
 def bench_recorder_write(quick: bool) -> dict:
@@ -864,13 +946,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='benchmarks/run', description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
-                    help='core offline fast pingpong blackout lockstep realtime recorder play '
-                    'analysis memory')
+                    help='core offline fast general pingpong blackout lockstep realtime '
+                    'recorder play analysis memory (core offline fast general start no ROS '
+                    'node)')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
-    want = set(a.only or ['core', 'offline', 'fast', 'pingpong', 'blackout', 'lockstep',
-                          'realtime', 'recorder', 'play', 'analysis', 'memory'])
+    want = set(a.only or ['core', 'offline', 'fast', 'general', 'pingpong', 'blackout',
+                          'lockstep', 'realtime', 'recorder', 'play', 'analysis', 'memory'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
@@ -885,6 +968,9 @@ def main(argv=None) -> int:
     if 'fast' in want:
         progress('the compiled C engine beside the numpy path')
         out['fast_engine'] = bench_fast(a.quick)
+    if 'general' in want:
+        progress('general: the node step with the structured basis, and C beside numpy')
+        out['general'] = bench_general(a.quick)
     rate = None
     if 'pingpong' in want or 'lockstep' in want:
         progress('controller node latency and bare ping-pong')
