@@ -274,6 +274,11 @@ class IblfController:
         self._q0 = self._posture(params)
         self._kc_list = params.kc.tolist()
         self._kz_list = params.kz.tolist()
+        self._kw_list = params.kw.tolist()
+        self._gamma_list = params.gamma.tolist()
+        self._sigma_list = params.sigma.tolist()
+        self._delta_list = params.delta.tolist()
+        self._center_list = params.box_center.tolist()
         self._brake = saturation.brake_parameters(params.effort_limit, params.safety_mass,
                                                   params.kc)
         if self._rrp:
@@ -325,38 +330,69 @@ class IblfController:
         h = min(dt, p.max_adaptation_dt) if dt > 0.0 and not self.frozen else 0.0
         if h > 0.0 and st.active.any():
             # (22) W += h W_dot = W (1 - h Gamma sigma) - h Gamma omega S^T, in place
-            a = st.active[:, None]
-            hg = np.where(a, h * p.gamma, 0.0)                                    # (N, 3)
-            st.W *= (1.0 - hg * p.sigma)[:, :, None]
-            st.W -= (hg * st.omega)[:, :, None] * st.S[:, None, :]
-            st.p_hat += np.where(a, h * st.dp, 0.0)                               # (23)
-            np.maximum(st.p_hat, 0.0, out=st.p_hat)     # p_hat estimates a bound: keep >= 0
+            if self.batch == 1:         # one robot (active): the same on floats
+                hg = [h * g for g in self._gamma_list]
+                W0 = st.W[0]
+                W0 *= np.array([[1.0 - a * s] for a, s in zip(hg, self._sigma_list)])
+                W0 -= np.multiply.outer([a * o for a, o in zip(hg, st.omega[0].tolist())],
+                                        st.S[0])
+                st.p_hat[0] = [max(v + h * d, 0.0) for v, d in zip(            # (23), >= 0
+                    st.p_hat[0].tolist(), st.dp[0].tolist())]
+            else:
+                a = st.active[:, None]
+                hg = np.where(a, h * p.gamma, 0.0)                                # (N, 3)
+                st.W *= (1.0 - hg * p.sigma)[:, :, None]
+                st.W -= (hg * st.omega)[:, :, None] * st.S[:, None, :]
+                st.p_hat += np.where(a, h * st.dp, 0.0)                           # (23)
+                np.maximum(st.p_hat, 0.0, out=st.p_hat)  # p_hat estimates a bound: keep >= 0
 
         x, J = self.kinematics.fk_jacobian(q)
-        dx = (J @ dq[:, :, None])[:, :, 0]
-        xr = x - c if self._centred else x              # the position seen from the centre
-        margin = 1.0 - np.abs(xr) / kc
-        violated_axes = margin <= 0.0
-        violation = violated_axes.any(axis=-1)
-        any_violation = violation.any()
-        xs = np.where(violated_axes, 0.0, xr) if any_violation else xr  # keep the law finite
-
-        z = x - xd                                                                   # (4)
         if self.batch == 1:
-            # one robot: the same expressions on floats, axis by axis (several times faster)
-            cols = [iblf.axis_terms(*v, ops=iblf.SCALAR) for v in zip(
-                xs[0].tolist(), dx[0].tolist(), xdr[0].tolist(), dxd[0].tolist(),
-                ddxd[0].tolist(), self._kc_list, self._kz_list)]
-            alpha, dalpha, phi = np.array(cols).T[:, None, :]                        # (13), (18)
+            # one robot: the same expressions on floats, axis by axis (several times faster
+            # than numpy calls on (1, 3) arrays); the batched branch below is the reference
+            Jl, dql, xl = J[0].tolist(), dq[0].tolist(), x[0].tolist()
+            dxl = [_dot(r, dql) for r in Jl]
+            xrl = [a - b for a, b in zip(xl, self._center_list)] if self._centred else xl
+            marg = [1.0 - abs(a) / k for a, k in zip(xrl, self._kc_list)]
+            any_violation = min(marg) <= 0.0
+            xsl = ([0.0 if m <= 0.0 else a for a, m in zip(xrl, marg)] if any_violation
+                   else xrl)                                          # keep the law finite
+            al, dal, phil = zip(*[iblf.axis_terms(*v, ops=iblf.SCALAR) for v in zip(
+                xsl, dxl, xdr[0].tolist(), dxd[0].tolist(), ddxd[0].tolist(),
+                self._kc_list, self._kz_list)])                                # (13), (18)
+            oml = [a - b for a, b in zip(dxl, al)]                                   # (5)
+            rows = np.array([xrl, dxl, al, dal, marg, phil, oml,
+                             [a - b for a, b in zip(xl, xd[0].tolist())]])          # (4)
+            xr, dx, alpha, dalpha, margin, phi, omega, z = rows[:, None, :]
+            Z = rows[:4].reshape(1, 12)
+            violated_axes = margin <= 0.0
+            violation = np.array([any_violation])
         else:
+            dx = (J @ dq[:, :, None])[:, :, 0]
+            xr = x - c if self._centred else x          # the position seen from the centre
+            margin = 1.0 - np.abs(xr) / kc
+            violated_axes = margin <= 0.0
+            violation = violated_axes.any(axis=-1)
+            any_violation = violation.any()
+            xs = np.where(violated_axes, 0.0, xr) if any_violation else xr  # keep it finite
+            z = x - xd                                                               # (4)
             alpha, dalpha, phi = iblf.axis_terms(xs, dx, xdr, dxd, ddxd, kc, p.kz)   # (13), (18)
-        omega = dx - alpha                                                           # (5)
-        Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
+            omega = dx - alpha                                                       # (5)
+            Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
         S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)                   # (N, l)
-        tanh_w = np.tanh(omega / p.delta)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
-        tau_x = -p.kw * omega - phi + _w_dot_s(st.W, S) - st.p_hat * tanh_w
-        tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                     # (19) tau = J^T tau_x
+        if self.batch == 1:
+            twl = [math.tanh(o / d) for o, d in zip(oml, self._delta_list)]
+            txl = [-k * o - f + w - ph * t for k, o, f, w, ph, t in zip(
+                self._kw_list, oml, phil, _w_dot_s(st.W, S)[0].tolist(),
+                st.p_hat[0].tolist(), twl)]
+            trl = [_dot(col, txl) for col in zip(*Jl)]                # (19) tau = J^T tau_x
+            tanh_w, tau_x = np.array([twl, txl])[:, None, :]
+            tau_raw = np.array([trl])
+        else:
+            tanh_w = np.tanh(omega / p.delta)
+            tau_x = -p.kw * omega - phi + _w_dot_s(st.W, S) - st.p_hat * tanh_w
+            tau_raw = (tau_x[:, None, :] @ J)[:, 0, :]                 # (19) tau = J^T tau_x
         smin = near = None
         tau_ns = 0.0
         if not self._rrp:
@@ -375,10 +411,10 @@ class IblfController:
         lim = p.effort_limit
         # barrier first under the effort limits (see ``saturation``): the safety force,
         # f_s = -phi + brake, is realised exactly while it fits; tracking gets what is left
-        if self.batch == 1 and not any_violation and not saturation.any_active_one(
-                xr[0].tolist(), dx[0].tolist(), dq[0].tolist(), tau_raw[0].tolist(),
-                self._kc_list, self._lim_list, self._brake, self._keep_out, self._spin,
-                x_abs=x[0].tolist() if self._centred else None):
+        quiet = self.batch == 1 and not any_violation and not saturation.any_active_one(
+            xrl, dxl, dql, tau_raw[0].tolist(), self._kc_list, self._lim_list, self._brake,
+            self._keep_out, self._spin, x_abs=xl if self._centred else None)
+        if quiet:
             pick = over = np.zeros(1, dtype=bool)      # one robot, nothing binds: the paper's
         else:
             box = saturation.brake_force(xr, dx, kc, *self._brake)
@@ -392,7 +428,7 @@ class IblfController:
             over = (np.abs(tau_raw) > lim).any(axis=-1)
             braking = (brake != 0.0).any(axis=-1) | (spin != 0.0).any(axis=-1)
             pick = over | braking
-        if pick.any() or any_violation:
+        if not quiet and (pick.any() or any_violation):
             f_s = brake - phi
             tau_s = (f_s[:, None, :] @ J)[:, 0, :] + spin
             f_t = saturation.yield_to_safety(tau_x + phi, box, keep)
@@ -410,7 +446,8 @@ class IblfController:
         else:
             shortfall = np.zeros_like(tau_raw)
 
-        tau = np.minimum(np.maximum(tau_raw, -lim), lim)
+        # quiet: |tau_raw| <= lim on every joint (any_active_one), so the clip is the identity
+        tau = tau_raw.copy() if quiet else np.minimum(np.maximum(tau_raw, -lim), lim)
         saturated = over
 
         # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or frozen
@@ -467,6 +504,14 @@ class IblfController:
             arr = np.broadcast_to(arr, (len(values), n, width))
         _check_plausible(arr, names)
         return arr
+
+
+def _dot(a, b) -> float:
+    """sum_j a_j b_j on floats, left to right."""
+    acc = 0.0
+    for u, v in zip(a, b):
+        acc += u * v
+    return acc
 
 
 def _w_dot_s(W: np.ndarray, S: np.ndarray) -> np.ndarray:

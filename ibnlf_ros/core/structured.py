@@ -168,10 +168,10 @@ class StructuredBasis:
         ia, iv = self._inv_a, self._inv_v
         ivv = iv * iv
         dx, al = z[3:6], z[6:9]
-        v = np.array([1.0, *(d * ia for d in z[9:12]),
-                      *((d * a) * ivv for d in dx for a in al), *(d * iv for d in dx),
-                      *(math.tanh(w * self._inv_f) for w in dq)])
-        if self._limit > 0.0:
-            np.minimum(np.maximum(v, -self._limit, out=v), self._limit, out=v)
+        v = [1.0, *(d * ia for d in z[9:12]), *((d * a) * ivv for d in dx for a in al),
+             *(d * iv for d in dx), *(math.tanh(w * self._inv_f) for w in dq)]
+        lim = self._limit
+        if lim > 0.0 and (max(v) > lim or min(v) < -lim):
+            v = [min(max(f, -lim), lim) for f in v]
         mul = np.multiply.outer
         return mul(mul(mul(gs[0], gs[1]), gs[2]), v).reshape(self.size)

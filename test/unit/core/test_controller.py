@@ -169,6 +169,51 @@ def test_batched_step_equals_separate_steps():
         assert np.allclose(taub[i], tau, rtol=1e-13)
 
 
+DIAG = ('x', 'dx', 'z', 'omega', 'alpha', 'dalpha', 'tau_x', 'tau_unsaturated',
+        'weight_norms', 'p_hat', 'barrier_margin', 'saturated', 'violation', 'shortfall')
+
+
+@pytest.mark.parametrize('over', [
+    {},                                                     # the default RBF, limits of 1000
+    {'effort_limit': [15.0] * 3},                           # the allocation and brakes act
+    {'box_center': [-0.02, -0.05, 0.1], 'effort_limit': [40.0] * 3},       # a centred box
+    {'nn.basis': 'structured', 'nn.lattice': [2, 4, 4], 'nn.factor_limit': 2.0,
+     'effort_limit': [25.0] * 3}])
+def test_one_robot_path_equals_the_batched_path_over_many_steps(over):
+    """The one-robot step (floats, the quick test of ``saturation``) against the batched
+    arrays: effort, every diagnostic, W and p_hat, sample by sample, while the weights adapt,
+    the limits bind, the brakes act and (with the centred box) the arm leaves the box."""
+    p = controller_params_from(dict({'gamma': [500.0] * 3, 'sigma': [0.01] * 3}, **over))
+    rng = np.random.default_rng(9)
+    q0 = np.stack([KIN.ik(np.array(x)) for x in ([0.2, 0.6, 0.8], [-0.1, 0.9, -0.4],
+                                                  [0.24, -0.7, 0.6])])
+    one = [IblfController(p) for _ in range(3)]
+    many = IblfController(p, batch=3)
+    acted = {'saturated': False, 'violation': False}
+    for k in range(60):
+        q = q0 + 0.02 * np.sin(0.2 * k + np.arange(3))[:, None]
+        dq = rng.normal(0.0, 0.5, (3, 3))
+        xd = np.array([0.15, 0.6 + 0.01 * k, 0.75])
+        ref = (xd, [0.0, 0.5, -0.2], [0.0, 1.0, 0.0], 0.001 if k else 0.0)
+        tb, db = many.step(q, dq, *ref)
+        for i, c in enumerate(one):
+            t1, d1 = c.step(q[i], dq[i], *ref)
+            np.testing.assert_allclose(t1, tb[i], rtol=1e-12, atol=1e-12)
+            for f in DIAG:
+                np.testing.assert_allclose(getattr(d1, f)[0], getattr(db, f)[i], rtol=1e-12,
+                                           atol=1e-12, err_msg=f)
+        for f in acted:
+            acted[f] |= bool(np.any(getattr(db, f)))
+    for i, c in enumerate(one):
+        np.testing.assert_allclose(c.state.W[0], many.state.W[i], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(c.state.p_hat[0], many.state.p_hat[i], rtol=1e-12)
+    assert np.abs(many.state.W).max() > 0.0
+    if 'effort_limit' in over:
+        assert acted['saturated']
+    if 'box_center' in over:
+        assert acted['violation']
+
+
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 anyfloat = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-10, 10))
 
