@@ -163,6 +163,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
                                 fcols=fidx.shape[1], fval=fval, fwidth=fval.shape[1],
                                 fcount=fcount)
         lattice, scale = None, layout.scale
+        s_row = nodes                            # S_prev: the previous sample's S
     else:                        # the structured basis: S = g(x) (x) v(Z, dq)
         lay = StructuredBasis(p.nn, kin.n).layout()
         nodes = lay.size
@@ -173,6 +174,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
             inv_friction=lay.inv_friction, factor_limit=lay.factor_limit,
             n_joints=lay.n_joints, factors=lay.factors, size=lay.size)
         net, scale = None, np.zeros(12)         # input_scale: the RBF's only
+        s_row = sum(lay.lattice) + lay.factors    # S_prev: the factors S is rebuilt from
     b_decel, b_gain, b_zone, b_stiff = saturation.brake_parameters(p.effort_limit,
                                                                    p.safety_mass, p.kc)
     r_min, k_decel, k_gain, k_stiff = saturation.keep_out_parameters(p.effort_limit,
@@ -214,7 +216,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         cfg=cfg, p=p, n=n, nodes=nodes, steps=steps, dt_ns=dt_ns, tk=tk, record=bool(record),
         track=track, q=q, dq=dq, tau=np.zeros((n, 3)),
         W=np.full((n, 3, nodes), float(p.weight_initial)),
-        p_hat=np.tile(p.p_hat_initial, (n, 1)), S_prev=np.zeros((n, nodes)),
+        p_hat=np.tile(p.p_hat_initial, (n, 1)), S_prev=np.zeros((n, s_row)),
         om_prev=np.zeros((n, 3)), dp_prev=np.zeros((n, 3)), active=np.zeros(n, dtype=np.bool_),
         m3s=m3s, params=params, plant=plant, net=net, lattice=lattice, refs=refs, d=d,
         t_on=t_on,

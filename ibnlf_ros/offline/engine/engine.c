@@ -397,7 +397,8 @@ typedef struct {
 
 /* IblfController.step for robot i (batch semantics) with the controller P, the NN (the
  * structured basis lat, or when lat is NULL the RBF network net; same[j]: RBF node j's centre
- * indices are node j-1's) and the arm's l1. E is the scratch of either layer. flags: saturated,
+ * indices are node j-1's) and the arm's l1. S is robot i's previous S (RBF) or the factors it
+ * is rebuilt from (structured). E is the scratch of either layer. flags: saturated,
  * violation, limited (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the
  * numpy path). */
 static void step(i64 i, const double *qm, const double *dqm, const double *xd,
@@ -452,21 +453,55 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     double acc[3] = {0.0, 0.0, 0.0}, ws[3] = {0.0, 0.0, 0.0};
     double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
     if (lat != NULL) {
-        /* S = g (x) v: node (a, b, c) is (g1_a g2_b) g3_c, entry j = node m + k is it times v_k */
+        /* S = g (x) v: node (a, b, c) is (g1_a g2_b) g3_c, entry j = node m + k is it times
+           v_k. S is never stored: S holds the factors g1, g2, g3, v of the previous sample,
+           from which its entries are rebuilt by the same products (so bit for bit the S the
+           numpy path keeps); the sums over one node's m entries are taken first, then added
+           (a different order from numpy's BLAS dots, equal to rounding). */
         const i64 n1 = lat->lattice[0], n2 = lat->lattice[1], n3 = lat->lattice[2];
-        const i64 m = lat->factors;
+        const i64 m = lat->factors, nf = n1 + n2 + n3 + m;
         double *g1 = E, *g2 = E + n1, *g3 = E + n1 + n2, *v = E + n1 + n2 + n3;
+        const double *p1 = S, *p2 = S + n1, *p3 = S + n1 + n2, *pv = S + n1 + n2 + n3;
         structured_factors(lat, Z, dqm, E, v);
         i64 j = 0;
         for (i64 a = 0; a < n1; a++)
             for (i64 b = 0; b < n2; b++) {
-                double gab = g1[a] * g2[b];
-                for (i64 c = 0; c < n3; c++) {
-                    double gp = gab * g3[c];
-                    for (i64 k = 0; k < m; k++, j++)
-                        nn_entry(j, gp * v[k], upd, fw, ho, W0, W1, W2, S, acc, ws);
+                double gab = g1[a] * g2[b], pab = p1[a] * p2[b];
+                for (i64 c = 0; c < n3; c++, j += m) {
+                    double gp = gab * g3[c], pp = pab * p3[c];
+                    double a0 = 0.0, a1 = 0.0, a2 = 0.0, s0 = 0.0, s1 = 0.0, s2 = 0.0;
+                    double *w0p = W0 + j, *w1p = W1 + j, *w2p = W2 + j;
+                    for (i64 k = 0; k < m; k++) {
+                        double sj = gp * v[k];
+                        double w0 = w0p[k], w1 = w1p[k], w2 = w2p[k];
+                        if (upd) {
+                            double sp = pp * pv[k];
+                            w0 = w0 * fw[0];
+                            w0 = w0 - ho[0] * sp;
+                            w1 = w1 * fw[1];
+                            w1 = w1 - ho[1] * sp;
+                            w2 = w2 * fw[2];
+                            w2 = w2 - ho[2] * sp;
+                            w0p[k] = w0;
+                            w1p[k] = w1;
+                            w2p[k] = w2;
+                        }
+                        a0 += w0 * w0;
+                        a1 += w1 * w1;
+                        a2 += w2 * w2;
+                        s0 += w0 * sj;
+                        s1 += w1 * sj;
+                        s2 += w2 * sj;
+                    }
+                    acc[0] += a0;
+                    acc[1] += a1;
+                    acc[2] += a2;
+                    ws[0] += s0;
+                    ws[1] += s1;
+                    ws[2] += s2;
                 }
             }
+        memcpy(S, E, sizeof(double) * (size_t)nf);      /* this sample's factors, for (22) */
     } else {
         double zz = 0.0;
         for (int m = 0; m < 12; m++) {
@@ -635,7 +670,8 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
  * diverged. The controller P, the NN (the structured basis lat, or when lat is NULL the RBF
  * network net; net may be NULL with lat) and the plant pl are the records above; m3s
  * (n,) is each robot's payload mass m3. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3);
- * W (n, 3, l); S_prev (n, l), l = lat->size or net->nodes; refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
+ * W (n, 3, l), l = lat->size or net->nodes; S_prev (n, l) the previous S (RBF), or (n,
+ * n1 + n2 + n3 + factors) its factors (structured); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
  * 3); dist (n, 3), t_on, t_off (n,); sums (2, n, 3); peaks (6, n, 3); counts (2, n); rec
  * (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out (2, steps + 1, 3). Runs robots
  * i0 .. i1 - 1; returns -1 when out of memory. */
@@ -652,6 +688,8 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
 {
     const int rbf = lat == NULL;
     const i64 nodes = rbf ? net->nodes : lat->size;
+    const i64 sstride = rbf ? nodes : lat->lattice[0] + lat->lattice[1] + lat->lattice[2]
+                                       + lat->factors;        /* S_prev's row */
     const i64 nk = rbf ? net->nk : 0, fcols = rbf ? net->fcols : 0;
     const i64 fwidth = rbf ? net->fwidth : 0;
     const i64 *fidx = rbf ? net->fidx : NULL;
@@ -694,7 +732,7 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
                 h = pmin(dt, P->max_adaptation_dt);
             const double *rk = refs + k * 9;
             step(i, qm, dqm, rk, rk + 3, rk + 6, h, W + i * 3 * nodes, p_hat,
-                 S_prev + i * nodes, om_prev, dp_prev, active, P, net, lat, same, pl->l1, taui,
+                 S_prev + i * sstride, om_prev, dp_prev, active, P, net, lat, same, pl->l1, taui,
                  &o, E, flags);
             /* summary: the true position at t_k */
             fk_jac(qi, pl->l1, xt, Jt);
