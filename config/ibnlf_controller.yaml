@@ -87,6 +87,8 @@ ibnlf_controller:
     max_acceleration: 0.5
     # ~/target: a target closer than this to a face of the box (or outside it) is refused [m]
     target_margin: 0.01
+    # Learned weights to start from (a .npz written by ~/save_weights or simulate --weights-out), read at configure: a file saved for another basis, law, joint names or kinematic model is refused and the node stays unconfigured; empty: W_hat(0) = weight_initial. ~/save_weights writes here (empty: $ROS_HOME/ibnlf_ros/<node>.weights.npz) (read-only)
+    weights_file: ''
     # Control law: the paper's iBLF, the log-type barrier of Tee, Ge and Tay (blf) or no barrier (nn), all with the same NN and gains; for comparisons (see the study command) (read-only)
     law: 'iblf'
     # No JointState for this long (steady clock, whatever use_sim_time says) is a fault (stale state) [s]

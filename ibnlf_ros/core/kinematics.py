@@ -21,6 +21,7 @@ These are known to the controller. The dynamics are not, and live in ``sim_plant
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import sys
@@ -251,6 +252,8 @@ class UrdfKinematics:
         pin = _pinocchio()
         self._pin = pin
         self.base_frame, self.tip_frame = str(base_frame), str(tip_frame)
+        # what a saved weights file records of this model (ibnlf_ros.core.weights)
+        self.urdf_sha256 = hashlib.sha256(urdf_xml.encode('utf-8')).hexdigest()
         self.model, names = load_pinocchio_model(urdf_xml, base_frame, tip_frame, joints,
                                                  reference)
         m = self.model

@@ -7,6 +7,11 @@ to t_k + dt. Times are integer nanoseconds, as in the header stamps of the ROS r
 ``simulate SCENARIO --out DIR [--duration S]`` writes DIR/metrics.json, DIR/figure.png and
 DIR/run.npz, and prints the metrics table. It exits with status 4 when the run left the box
 (|x_i| >= kc_i at some sample), after printing the effort shortfall the barrier met.
+
+Learned weights (``ibnlf_ros.core.weights``, docs/scenarios.md): ``--weights-in FILE`` starts
+the law from a saved W_hat and p_hat (the scenario's ``weights_file`` when not given), refused
+with status 2 and every difference named when the file belongs to another basis, law, joint
+names or model; ``--weights-out FILE`` saves the final ones. Both engines take them.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 from ibnlf_ros.analysis.report import format_table, write_figure, write_metrics
 from ibnlf_ros.core.errors import ScenarioError
 from ibnlf_ros.core.metrics import compute_metrics
+from ibnlf_ros.core.weights import WeightsFileError, load_into, read_weights, write_weights
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
@@ -30,7 +36,7 @@ from .progress import sim_time_printer
 from .summary import RunSummary
 
 __all__ = ['simulate', 'simulate_batch', 'metrics_of', 'left_the_box_report', 'ENGINES',
-           'choose_engine', 'EXIT_LEFT_THE_BOX', 'main']
+           'choose_engine', 'EXIT_LEFT_THE_BOX', 'scenario_weights_identity', 'main']
 
 
 EXIT_LEFT_THE_BOX = 4      # simulate's (and demo's) exit status when a run violated the box
@@ -59,7 +65,8 @@ class _Centred:
 def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | None = None,
                    progress=None, record: bool = True, disturbance=None, drop_every: int = 0,
                    delay_steps: int = 0, law: str = 'iblf', track: int | None = None,
-                   timing: bool = False, freeze_diverged: bool = False) -> dict:
+                   timing: bool = False, freeze_diverged: bool = False,
+                   initial_weights=None, keep_weights: bool = False) -> dict:
     """Run N closed loops at once. q0/dq0 (N, 3), payloads (N,). Returns arrays (K, N, ...).
 
     ``disturbance(t) -> (N, 3)``, when given, replaces the scenario's additive joint
@@ -76,6 +83,10 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     step of the batch (``step_seconds``, (K,)). ``freeze_diverged``: a run whose plant state
     diverges is held there (``SimulatedArm``) instead of raising; then ``summary['diverged']``
     (N,) and ``summary['diverged_at']`` (N,) [s, NaN if not] say which and when.
+    ``initial_weights`` = (W, p_hat), (3, l) and (3,) or one per run (N, 3, l) and (N, 3): the
+    adaptive law starts from them instead of weight_initial and p_hat_initial (a warm start,
+    ``ibnlf_ros.core.weights``); ``keep_weights`` puts the final ones in
+    ``log['final_weights']`` = {'W': (N, 3, l), 'p_hat': (N, 3)}.
     """
     # imported here, not at the top: the compiled engines' processes need neither
     from ibnlf_ros.core.baselines import make_law
@@ -102,6 +113,10 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
     shift = law != 'iblf' and bool(np.any(center != 0.0))
     ctrl = make_law(law, params, _Centred(kin, center) if shift else kin, batch=n,
                     dynamics=arm.dyn)
+    if (initial_weights is not None or keep_weights) and not hasattr(ctrl, 'state'):
+        raise ValueError(f'law {law!r} has no weights to start from or keep')
+    if initial_weights is not None:
+        load_into(ctrl, *initial_weights)
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
@@ -186,6 +201,8 @@ def simulate_batch(sc: Scenario, q0=None, dq0=None, payloads=None, batch: int | 
         extra['diverged'] = arm.diverged.copy()
         extra['diverged_at'] = arm.diverged_at.copy()
     log['summary'] = acc.finalise(**extra)
+    if keep_weights:
+        log['final_weights'] = {'W': ctrl.state.W.copy(), 'p_hat': ctrl.state.p_hat.copy()}
     log['t'] = np.arange(steps + 1) * dt_ns * 1e-9
     log['kc'] = params.kc
     log['box_center'] = center
@@ -224,19 +241,53 @@ def choose_engine(sc: Scenario, engine: str = 'auto') -> tuple[str, str]:
     return 'c', 'c (the compiled engine; --engine numpy runs the numpy reference)'
 
 
-def simulate(sc: Scenario, progress=None, engine: str = 'numpy') -> dict:
+def simulate(sc: Scenario, progress=None, engine: str = 'numpy', weights=None,
+             keep_weights: bool = False) -> dict:
     """One closed loop; arrays (K, 3). ``engine``: 'numpy' (the reference), 'c' (the same
     loop compiled: ``ibnlf_ros.offline.engine``; iblf on the RRP arm, 'numba' is an alias)
-    or 'auto' (``choose_engine``)."""
+    or 'auto' (``choose_engine``). ``weights`` = (W (3, l), p_hat (3,)): start from them (a
+    warm start); ``keep_weights``: the final ones in ``run['final_weights']`` = {'W': (3, l),
+    'p_hat': (3,)}. Both engines take them."""
     engine = choose_engine(sc, engine)[0]
     if engine == 'c':
-        from .engine.batch import simulate_batch_fast
-        log = simulate_batch_fast(sc, progress=progress, engine=engine)
+        log = _simulate_compiled(sc, progress, weights, keep_weights)
     else:
-        log = simulate_batch(sc, progress=progress)
-    return {k: (v[:, 0] if isinstance(v, np.ndarray) and v.ndim >= 2
-                and k not in ('kc', 'box_center') else v)
-            for k, v in log.items()}
+        log = simulate_batch(sc, progress=progress, initial_weights=weights,
+                             keep_weights=keep_weights)
+    run = {k: (v[:, 0] if isinstance(v, np.ndarray) and v.ndim >= 2
+               and k not in ('kc', 'box_center') else v)
+           for k, v in log.items()}
+    if keep_weights:
+        run['final_weights'] = {k: v[0] for k, v in log['final_weights'].items()}
+    return run
+
+
+def _simulate_compiled(sc: Scenario, progress, weights, keep_weights: bool) -> dict:
+    """``simulate_batch_fast`` for one run, starting from ``weights`` and keeping the final
+    ones: the engine's state (``batch.prepare``) holds W and p_hat, set before the run."""
+    from .engine import batch
+    if weights is None and not keep_weights:
+        return batch.simulate_batch_fast(sc, progress=progress, engine='c')
+    st = batch.prepare(sc)
+    if weights is not None:
+        W, p_hat = (np.asarray(v, dtype=float) for v in weights)
+        if W.shape != st.W.shape[1:] or p_hat.shape != st.p_hat.shape[1:]:
+            raise ValueError(f'weights of shape W {W.shape}, p_hat {p_hat.shape}; the '
+                             f'compiled engine runs W {st.W.shape[1:]}, p_hat '
+                             f'{st.p_hat.shape[1:]}')
+        st.W[...] = W
+        st.p_hat[...] = p_hat
+    log = batch.finish(st, batch.run(st, batch.kernel('c'), progress))
+    if keep_weights:
+        log['final_weights'] = {'W': st.W.copy(), 'p_hat': st.p_hat.copy()}
+    return log
+
+
+def scenario_weights_identity(sc: Scenario, law: str = 'iblf') -> dict:
+    """What the weights of ``sc``'s controller running ``law`` belong to (the identity of
+    ``ibnlf_ros.core.weights``, as the controller node computes it)."""
+    from ibnlf_ros.params.controller import weights_identity
+    return weights_identity(sc.controller, sc.kinematics, law, sc.controller_params)
 
 
 def metrics_of(sc: Scenario, run: dict, window: float = 4.0) -> dict:
@@ -298,12 +349,32 @@ def main(argv=None) -> int:
                     help='auto (default: the compiled C engine where it supports the '
                          'scenario, else numpy; it says which ran), numpy (the reference) or '
                          'c (iblf on the RRP arm; numba is an alias of c)')
+    ap.add_argument('--weights-in', type=Path, default=None, metavar='FILE',
+                    help='start from the weights in FILE (saved by --weights-out or the '
+                         'node\'s ~/save_weights; default: the scenario\'s weights_file, if '
+                         'any); a file of another basis, law, joints or model is refused')
+    ap.add_argument('--weights-out', type=Path, default=None, metavar='FILE',
+                    help='save the final W_hat and p_hat to FILE (.npz)')
     a = ap.parse_args(argv)
     try:
         sc = load_scenario(a.scenario, a.duration)
     except ScenarioError as exc:
         print(f'simulate: {exc}', file=sys.stderr)
         return 2
+    weights_in = a.weights_in
+    if weights_in is None and sc.controller.get('weights_file'):
+        weights_in = Path(sc.controller['weights_file']).expanduser()
+    weights = None
+    identity = scenario_weights_identity(sc) if weights_in or a.weights_out else None
+    if weights_in is not None:
+        try:
+            saved = read_weights(weights_in, identity)
+        except WeightsFileError as exc:
+            print(f'simulate: {exc}', file=sys.stderr)
+            return 2
+        weights = (saved.W, saved.p_hat)
+        print(f'simulate: starting from the weights in {weights_in} (|W_hat| per axis '
+              f'{np.linalg.norm(saved.W, axis=1).round(4).tolist()})', file=sys.stderr)
     print(f'simulate: scenario {sc.name} ({sc.path}), {sc.duration:g} s', file=sys.stderr)
     engine, why = choose_engine(sc, a.engine)
     if a.engine in ('c', 'numba'):
@@ -317,7 +388,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         run = simulate(sc, progress=sim_time_printer(sys.stderr, sc.duration),
-                       engine=engine)
+                       engine=engine, weights=weights, keep_weights=a.weights_out is not None)
     except RuntimeError as exc:         # NotImplementedError, or no C compiler
         if not isinstance(exc, (NotImplementedError, *_build_errors(engine))):
             raise
@@ -328,6 +399,14 @@ def main(argv=None) -> int:
     m['wall_time'] = wall
     m['engine'] = engine
     write_report(a.out, sc, run, m, figure=not a.no_figure)
+    if a.weights_out is not None:
+        fw = run['final_weights']
+        write_weights(a.weights_out, fw['W'], fw['p_hat'], identity, info={
+            'source': 'simulate', 'scenario': sc.name, 'scenario_path': str(sc.path),
+            'duration': sc.duration, 'engine': engine,
+            'weights_in': None if weights_in is None else str(weights_in),
+            'saved_at': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())})
+        print(f'simulate: wrote the final weights to {a.weights_out}', file=sys.stderr)
     print(format_table(m))
     fig = '' if a.no_figure else f' and {a.out / "figure.png"}'
     print(f'wrote {a.out / "metrics.json"}{fig} ({wall:.1f} s wall)')

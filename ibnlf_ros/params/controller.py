@@ -9,10 +9,11 @@ from ..core.errors import ParameterError
 from ..core.kinematics import make_kinematics
 from ..core.rbf import BASES, LAYOUTS, RBFParams
 from ..core.supervisor import FAULT_ACTIONS
+from ..core.weights import identity_of
 from .spec import ParamSpec, merge
 
 __all__ = ['CONTROLLER_SCHEMA', 'CONTROLLER_NODE', 'controller_params_from', 'kinematics_from',
-           'FAULT_ACTIONS', 'DEFAULT_EFFORT_LIMIT']
+           'FAULT_ACTIONS', 'DEFAULT_EFFORT_LIMIT', 'joint_names_from', 'weights_identity']
 
 DEFAULT_EFFORT_LIMIT = 100.0    # per joint, for the rrp model when effort_limit is empty
 
@@ -135,6 +136,11 @@ CONTROLLER_SCHEMA = (
        'm/s^2', min=0.0, min_exclusive=True, max=1e4),
     _P('target_margin', 'double', 0.01, '~/target: a target closer than this to a face of the '
        'box (or outside it) is refused', 'm', min=0.0, max=100.0),
+    _P('weights_file', 'string', '', 'Learned weights to start from (a .npz written by '
+       '~/save_weights or simulate --weights-out), read at configure: a file saved for another '
+       'basis, law, joint names or kinematic model is refused and the node stays '
+       'unconfigured; empty: W_hat(0) = weight_initial. ~/save_weights writes here (empty: '
+       '$ROS_HOME/ibnlf_ros/<node>.weights.npz)', read_only=True),
     _P('law', 'string', 'iblf', 'Control law: the paper\'s iBLF, the log-type barrier of Tee, '
        'Ge and Tay (blf) or no barrier (nn), all with the same NN and gains; for comparisons '
        '(see the study command)', read_only=True, choices=('iblf', 'blf', 'nn')),
@@ -212,3 +218,19 @@ def controller_params_from(values: Mapping[str, object], kinematics=None) -> Con
         p_hat_initial=v['p_hat_initial'], weight_initial=float(v['weight_initial']),
         max_adaptation_dt=float(v['max_adaptation_dt']), safety_mass=float(v['safety_mass']),
         nn=nn)
+
+
+def joint_names_from(values: Mapping[str, object], kinematics) -> list:
+    """The joints of q and of the command, in order: rrp names its three (``joints``); a URDF
+    model its chain (``kinematics.joint_names``)."""
+    v = merge(CONTROLLER_SCHEMA, values, CONTROLLER_NODE)
+    return list(v['joints']) if v['robot'] == 'rrp' else list(kinematics.joint_names)
+
+
+def weights_identity(values: Mapping[str, object], kinematics, law: str | None = None,
+                     params: ControllerParams | None = None) -> dict:
+    """What the weights of this parameter set belong to (``ibnlf_ros.core.weights``): the
+    basis, the law (``law``, else the ``law`` parameter), the joint names, the model."""
+    v = merge(CONTROLLER_SCHEMA, values, CONTROLLER_NODE)
+    p = params if params is not None else controller_params_from(v, kinematics)
+    return identity_of(p, kinematics, law or v['law'], joint_names_from(v, kinematics))
