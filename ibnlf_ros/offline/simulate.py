@@ -361,6 +361,7 @@ def main(argv=None) -> int:
     except ScenarioError as exc:
         print(f'simulate: {exc}', file=sys.stderr)
         return 2
+    print(f'simulate: scenario {sc.name} ({sc.path}), {sc.duration:g} s', file=sys.stderr)
     weights_in = a.weights_in
     if weights_in is None and sc.controller.get('weights_file'):
         weights_in = Path(sc.controller['weights_file']).expanduser()
@@ -375,7 +376,6 @@ def main(argv=None) -> int:
         weights = (saved.W, saved.p_hat)
         print(f'simulate: starting from the weights in {weights_in} (|W_hat| per axis '
               f'{np.linalg.norm(saved.W, axis=1).round(4).tolist()})', file=sys.stderr)
-    print(f'simulate: scenario {sc.name} ({sc.path}), {sc.duration:g} s', file=sys.stderr)
     engine, why = choose_engine(sc, a.engine)
     if a.engine in ('c', 'numba'):
         from .engine.batch import unsupported

@@ -1,0 +1,155 @@
+"""Learn once, reuse: does a warm start from weights learned on another reference help?
+
+The measurement (docs/scenarios.md, "Learned weights"): on each reference of the suite
+(``ibnlf_ros.offline.references.suite``; the arm starting on it, effort limits ``--limit``),
+
+1. learn: a ``--learn`` s run (20 s) from W_hat(0) = weight_initial; its final weights are
+   saved to a file (``ibnlf_ros.core.weights``) and read back with the identity check, as the
+   node's ``weights_file`` would read them;
+2. reuse: every *other* reference starts from those weights, and from zero, and the RMS
+   ||z|| over the first ``--window`` s (4 s) of the two starts is compared.
+
+The runs of phase 2 last ``--window`` s: the loop is causal, so they are the first
+``--window`` s of a 20 s run. All runs of a phase go as one batch (``simulate_batch``, numpy:
+one robot per reference and start). The target of the general preset: the warm start halves
+that RMS (``ratio`` = warm / zero <= 0.5) for every pair.
+
+``python -m ibnlf_ros.offline.warmstart [SCENARIO] [--seed 1] [--per-kind 1]`` prints the
+JSON (the pairs, the ratios, their median and worst, ``target_met``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ibnlf_ros.core.weights import read_weights, write_weights
+from ibnlf_ros.scenario import Scenario, load_scenario
+
+from .references import KINDS, _Stacked, _start_on, suite
+from .simulate import scenario_weights_identity, simulate_batch
+
+__all__ = ['warm_start_table', 'main', 'TARGET_RATIO']
+
+TARGET_RATIO = 0.5         # the warm start halves the RMS of the first window
+
+
+def _stacked(sc: Scenario, specs, duration: float, limit: float | None) -> Scenario:
+    plant, ctrl = dict(sc.plant), dict(sc.controller)
+    if limit is not None:
+        plant['effort_limit'] = [float(limit)] * 3
+        ctrl['effort_limit'] = [float(limit)] * 3
+    return _Stacked(sc.name, sc.path, float(duration), ctrl, plant, sc.reference,
+                    refs=tuple(dict(sc.reference, **s) for s in specs))
+
+
+def _run(sc: Scenario, specs, duration: float, limit, weights=None, keep: bool = False):
+    st = _stacked(sc, specs, duration, limit)
+    q0, dq0 = _start_on(st, specs)
+    return simulate_batch(st, q0=q0, dq0=dq0, record=False, initial_weights=weights,
+                          keep_weights=keep)
+
+
+def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_kind: int = 1,
+                     kinds=KINDS, learn: float = 20.0, window: float = 4.0,
+                     limit: float | None = 1000.0, directory: Path | None = None,
+                     progress=None) -> dict:
+    """Learn on each reference, start every other one from those weights and from zero;
+    the RMS ||z|| over the first ``window`` s of both (see the module docstring)."""
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    specs = suite(seed, per_kind, kinds, learn)
+    names = [n for n, _ in specs]
+    refs = [r for _, r in specs]
+    n = len(specs)
+    if n < 2:
+        raise ValueError(f'a warm start needs at least 2 references, got {n}')
+    say = progress or (lambda m: None)
+    t0 = time.perf_counter()
+    log = _run(sc, refs, learn, limit, keep=True)
+    s = log['summary']
+    late = np.sqrt(np.sum(s['sum_sq_z_late'], -1) / max(s['late_samples'], 1))
+    say(f'learned on {n} references ({learn:g} s): {time.perf_counter() - t0:.1f} s')
+    identity = scenario_weights_identity(sc)
+    tmp = None
+    if directory is None:
+        tmp = tempfile.TemporaryDirectory(prefix='ibnlf-warmstart-')
+        directory = Path(tmp.name)
+    directory = Path(directory)
+    saved = []
+    for i, name in enumerate(names):
+        path = directory / f'{name}.weights.npz'
+        write_weights(path, log['final_weights']['W'][i], log['final_weights']['p_hat'][i],
+                      identity, info={'source': 'warmstart', 'reference': name,
+                                      'duration': learn})
+        w = read_weights(path, identity)                 # refused if it did not match
+        saved.append((w.W, w.p_hat))
+    if tmp is not None:
+        tmp.cleanup()
+    # phase 2: every target from zero, then from every other reference's weights
+    pairs = [(None, j) for j in range(n)] + [(i, j) for j in range(n) for i in range(n)
+                                             if i != j]
+    p = sc.controller_params
+    l_ = saved[0][0].shape[1]
+    W0 = np.stack([np.full((3, l_), p.weight_initial) if i is None else saved[i][0]
+                   for i, _ in pairs])
+    P0 = np.stack([p.p_hat_initial if i is None else saved[i][1] for i, _ in pairs])
+    t0 = time.perf_counter()
+    log2 = _run(sc, [refs[j] for _, j in pairs], window, limit, weights=(W0, P0))
+    s2 = log2['summary']
+    rms = np.sqrt(s2['sum_sq_z'] / np.maximum(s2['samples'], 1))
+    say(f'{len(pairs)} starts ({window:g} s): {time.perf_counter() - t0:.1f} s')
+    zero = {names[j]: float(rms[k]) for k, (i, j) in enumerate(pairs) if i is None}
+    rows = []
+    for k, (i, j) in enumerate(pairs):
+        if i is None:
+            continue
+        rows.append({'learned_on': names[i], 'reference': names[j],
+                     'rms_warm': float(rms[k]), 'rms_zero': zero[names[j]],
+                     'ratio': float(rms[k]) / zero[names[j]],
+                     'violations': int(s2['violations'][k])})
+    ratios = np.array([r['ratio'] for r in rows])
+    return {
+        'scenario': sc.name, 'seed': seed, 'per_kind': per_kind, 'learn_s': learn,
+        'window_s': window, 'effort_limit': limit, 'references': names,
+        'learned_late_rms': dict(zip(names, late.tolist())),
+        'learn_violations': dict(zip(names, s['violations'].tolist())),
+        'rms_zero': zero, 'pairs': rows,
+        'ratio_median': float(np.median(ratios)), 'ratio_worst': float(np.max(ratios)),
+        'ratio_best': float(np.min(ratios)),
+        'pairs_halved': int(np.count_nonzero(ratios <= TARGET_RATIO)),
+        'pairs_total': int(ratios.size),
+        'violations': int(sum(r['violations'] for r in rows)),
+        'target_ratio': TARGET_RATIO,
+        'target_met': bool(np.all(ratios <= TARGET_RATIO)),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='warmstart', description=__doc__.split('\n\n')[0])
+    ap.add_argument('scenario', nargs='?', default='general',
+                    help='scenario name or file (default general)')
+    ap.add_argument('--seed', type=int, default=1, help='suite seed (default 1: not the '
+                    'seed-0 draws general was chosen on)')
+    ap.add_argument('--per-kind', type=int, default=1)
+    ap.add_argument('--kinds', default=','.join(KINDS))
+    ap.add_argument('--learn', type=float, default=20.0, help='learning run [s]')
+    ap.add_argument('--window', type=float, default=4.0, help='compared window [s]')
+    ap.add_argument('--limit', type=float, default=1000.0, help='effort limits')
+    ap.add_argument('--save-dir', type=Path, default=None,
+                    help='keep the learned weights files here')
+    a = ap.parse_args(argv)
+    table = warm_start_table(a.scenario, a.seed, a.per_kind, a.kinds.split(','), a.learn,
+                             a.window, a.limit, a.save_dir,
+                             progress=lambda m: print(f'warmstart: {m}', file=sys.stderr))
+    print(json.dumps(table, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
