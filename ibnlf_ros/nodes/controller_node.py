@@ -20,8 +20,10 @@ then nothing. ``autostart`` (default true) configures and activates at start-up,
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -43,11 +45,14 @@ from ..core.controller import IblfController
 from ..core.errors import ReferenceError_
 from ..core.reference import PointTrajectory, ReferenceManager, point_to_point
 from ..core.supervisor import ERROR, OK, WARN, Event, Supervisor, SupervisorSettings
+from ..core.weights import load_into, read_weights, snapshot, write_weights
 from ..params.controller import (
     CONTROLLER_NODE,
     CONTROLLER_SCHEMA,
     controller_params_from,
+    joint_names_from,
     kinematics_from,
+    weights_identity,
 )
 from ..params.ros import declare_schema, install_validator, read_schema
 from .conversions import (
@@ -60,7 +65,7 @@ from .conversions import (
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS', 'PARAMETERS_QOS',
-           'LATCHED_QOS', 'PATH_POINTS']
+           'LATCHED_QOS', 'PATH_POINTS', 'default_weights_path']
 
 REFERENCE_QOS = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -78,6 +83,14 @@ STATE_TOPICS = {
     'robust_gains': 'p_hat', 'barrier_margin': 'barrier_margin',
 }
 _S = TransitionCallbackReturn
+
+
+def default_weights_path(node_name: str) -> Path:
+    """Where ~/save_weights writes when weights_file is empty:
+    $ROS_HOME/ibnlf_ros/<node>.weights.npz ($ROS_HOME defaults to ~/.ros), the node's fully
+    qualified name with its slashes as dots (/arm/ibnlf_controller: arm.ibnlf_controller)."""
+    home = Path(os.environ.get('ROS_HOME') or Path.home() / '.ros').expanduser()
+    return home / 'ibnlf_ros' / f'{node_name.strip("/").replace("/", ".")}.weights.npz'
 
 
 def _peak(a, b):
@@ -124,6 +137,11 @@ class ControllerNode(LifecycleNode):
         self.loop = DirectLoop(self, executor)
         self._inbox = _Inbox()
         self._handoff = threading.Lock()         # O(1) hand-offs and command publishing
+        # held by the sample while the core's adaptive state changes, and by ~/save_weights
+        # while it copies W and p_hat (a copy: the file is written after, in the executor)
+        self._stepping = threading.Lock()
+        self._weights_identity: dict | None = None  # what this core's weights belong to
+        self._weights_source = ''                    # the file they started from, if any
         self._active = False
         self._x_last: np.ndarray | None = None  # replaced whole by the sample
         self._ref_peak: np.ndarray | None = None  # max |x_d| of the references in force
@@ -164,6 +182,7 @@ class ControllerNode(LifecycleNode):
                                      LATCHED_QOS)
         self.create_service(Trigger, '~/reset_adaptation', self._on_reset)
         self.create_service(SetBool, '~/freeze_adaptation', self._on_freeze)
+        self.create_service(Trigger, '~/save_weights', self._on_save_weights)
         # diagnostics are for people: on the steady clock, so they flow before sim time runs
         self.create_timer(values['diagnostics_period'], self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -172,9 +191,9 @@ class ControllerNode(LifecycleNode):
 
     def _joint_names(self, values: dict) -> list:
         """The joints of the command, in order: rrp names its three; a URDF model's chain."""
-        if self.kinematics is None or values['robot'] == 'rrp':
+        if self.kinematics is None:
             return list(values['joints'])
-        return list(self.kinematics.joint_names)
+        return joint_names_from(values, self.kinematics)
 
     def _on_description(self, msg: String) -> None:
         """The URDF from /robot_description (latched): build the model once, then start."""
@@ -214,10 +233,11 @@ class ControllerNode(LifecycleNode):
                                    '(std_msgs/String, transient local)')
             return
         if self.values['autostart']:
-            for trigger in (self.trigger_configure, self.trigger_activate):
+            for trigger, stays in ((self.trigger_configure, 'unconfigured'),
+                                   (self.trigger_activate, 'inactive')):
                 if trigger() != _S.SUCCESS:
-                    self.get_logger().error('autostart failed; the controller stays '
-                                            'inactive (see the reason above)')
+                    self.get_logger().error(f'autostart failed; the controller stays '
+                                            f'{stays} (see the reason above)')
                     return
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -235,11 +255,18 @@ class ControllerNode(LifecycleNode):
                                  "law 'iblf'")
             # the law is read-only: iblf, or a model-free baseline for comparisons
             core = make_law(values['law'], params, self.kinematics)
+            identity = weights_identity(values, self.kinematics, params=params)
+            source = values['weights_file']
+            if source:
+                # refused unless it belongs to this basis, law, joints and model
+                saved = read_weights(self._weights_path(source), identity)
+                load_into(core, saved.W, saved.p_hat)
         except ValueError as exc:
             self.get_logger().error(f'configure failed: {exc}')
             return _S.FAILURE
         with self._handoff:
             self.values, self.params, self.core = values, params, core
+            self._weights_identity, self._weights_source = identity, source
             self.refs = ReferenceManager()
             self._inbox = _Inbox()
             self._ref_peak = self._inbox_peak = None
@@ -247,9 +274,13 @@ class ControllerNode(LifecycleNode):
             self._pending_event = self._event_msg()
             self.decimation = int(values['state_decimation'])
         self._publish_box(params)
+        nn = params.nn
+        basis = (f'{nn.nodes} RBF nodes ({nn.centers})' if nn.basis == 'rbf' else
+                 f'structured basis, lattice {list(nn.lattice)}, l = {core.rbf.size}')
+        start = (f'W_hat and p_hat from {self._weights_path(source)}' if source else
+                 f'W_hat(0) = weight_initial = {params.weight_initial:g}')
         self.get_logger().info(f'configured: law {values["law"]}, joints {self.joints}, '
-                               f'kc {params.kc.tolist()}, '
-                               f'{params.nn.nodes} RBF nodes ({params.nn.centers})')
+                               f'kc {params.kc.tolist()}, {basis}; {start}')
         return _S.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -278,6 +309,7 @@ class ControllerNode(LifecycleNode):
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         with self._handoff:
             self.core = None
+            self._weights_identity, self._weights_source = None, ''
             self.refs = ReferenceManager()
             self._ref_peak = self._inbox_peak = None
             self._inbox = _Inbox()
@@ -475,6 +507,45 @@ class ControllerNode(LifecycleNode):
         self.get_logger().info(response.message)
         return response
 
+    def _weights_path(self, name: str) -> Path:
+        return Path(name).expanduser() if name else \
+            default_weights_path(self.get_fully_qualified_name())
+
+    def _on_save_weights(self, request, response):
+        """~/save_weights: W_hat and p_hat as they are now, to weights_file (or the default
+        path). The sample only waits for the copy (``_stepping``); the file is written here,
+        in the executor thread."""
+        with self._stepping:
+            core, identity = self.core, self._weights_identity
+            state = None if core is None or not hasattr(core, 'state') else snapshot(core)
+        path = self._weights_path(self.values['weights_file'])
+        if state is None:
+            response.success = False
+            response.message = ('not saved: the controller is not configured, so there are '
+                                'no weights' if core is None else
+                                f'not saved: law {self.values["law"]!r} has no weights')
+            self.get_logger().warning(response.message)
+            return response
+        W, p_hat = state
+        info = {'source': 'ibnlf_controller ~/save_weights',
+                'node': self.get_fully_qualified_name(), 'samples': self.samples,
+                'weights_file_at_configure': self._weights_source,
+                'saved_at': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
+        try:
+            write_weights(path, W, p_hat, identity, info)
+        except (OSError, ValueError) as exc:
+            response.success = False
+            response.message = f'not saved to {path}: {exc}'
+            self.get_logger().error(response.message)
+            return response
+        response.success = True
+        response.message = (f'saved W_hat ({W.shape[0]} x {W.shape[1]}, |W_hat| per axis '
+                            f'{np.linalg.norm(W, axis=1).round(6).tolist()}) and p_hat '
+                            f'{p_hat.round(6).tolist()} after {self.samples} samples to '
+                            f'{path}')
+        self.get_logger().info(response.message)
+        return response
+
     # -- the control sample (main thread) ---------------------------------------------------
     def _pick_up(self, t_ns: int) -> None:
         """Apply what the executor thread handed over: O(1) under the lock, then outside."""
@@ -522,7 +593,8 @@ class ControllerNode(LifecycleNode):
         dt, events = self.sup.on_state(t_ns, time.monotonic_ns())
         for e in events:
             self._report(e)
-        self._pick_up(t_ns)
+        with self._stepping:
+            self._pick_up(t_ns)
         core = self.core
         if not self.refs.active:
             x_now = self.kinematics.fk(q)
@@ -533,7 +605,8 @@ class ControllerNode(LifecycleNode):
                 self._report(Event(WARN, f'no reference yet: holding x = {x_now.tolist()}'))
         try:
             xd, dxd, ddxd = self.refs.sample(t_ns)
-            tau, d = core.step(q, dq, xd, dxd, ddxd, dt)
+            with self._stepping:       # W and p_hat change in place here (22)-(23)
+                tau, d = core.step(q, dq, xd, dxd, ddxd, dt)
         except (ValueError, ReferenceError_) as exc:
             self._fault(f'control step refused: {exc}', answered)
             return

@@ -7,7 +7,9 @@ The measurement (docs/scenarios.md, "Learned weights"): on each reference of the
    saved to a file (``ibnlf_ros.core.weights``) and read back with the identity check, as the
    node's ``weights_file`` would read them;
 2. reuse: every *other* reference starts from those weights, and from zero, and the RMS
-   ||z|| over the first ``--window`` s (4 s) of the two starts is compared.
+   ||z|| over the first ``--window`` s (4 s) of the two starts is compared. Each reference
+   also starts from its own weights (``rms_own``, ``ratio_own``): the best a warm start can
+   give there, against which the pairs can be read.
 
 The runs of phase 2 last ``--window`` s: the loop is causal, so they are the first
 ``--window`` s of a 20 s run. All runs of a phase go as one batch (``simulate_batch``, numpy:
@@ -91,9 +93,10 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
         saved.append((w.W, w.p_hat))
     if tmp is not None:
         tmp.cleanup()
-    # phase 2: every target from zero, then from every other reference's weights
-    pairs = [(None, j) for j in range(n)] + [(i, j) for j in range(n) for i in range(n)
-                                             if i != j]
+    # phase 2: every target from zero, from its own weights (the best a warm start can do:
+    # the state its own 20 s left), then from every other reference's weights
+    pairs = [(None, j) for j in range(n)] + [(j, j) for j in range(n)] + \
+        [(i, j) for j in range(n) for i in range(n) if i != j]
     p = sc.controller_params
     l_ = saved[0][0].shape[1]
     W0 = np.stack([np.full((3, l_), p.weight_initial) if i is None else saved[i][0]
@@ -105,9 +108,10 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
     rms = np.sqrt(s2['sum_sq_z'] / np.maximum(s2['samples'], 1))
     say(f'{len(pairs)} starts ({window:g} s): {time.perf_counter() - t0:.1f} s')
     zero = {names[j]: float(rms[k]) for k, (i, j) in enumerate(pairs) if i is None}
+    own = {names[j]: float(rms[k]) for k, (i, j) in enumerate(pairs) if i == j}
     rows = []
     for k, (i, j) in enumerate(pairs):
-        if i is None:
+        if i is None or i == j:
             continue
         rows.append({'learned_on': names[i], 'reference': names[j],
                      'rms_warm': float(rms[k]), 'rms_zero': zero[names[j]],
@@ -119,7 +123,8 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
         'window_s': window, 'effort_limit': limit, 'references': names,
         'learned_late_rms': dict(zip(names, late.tolist())),
         'learn_violations': dict(zip(names, s['violations'].tolist())),
-        'rms_zero': zero, 'pairs': rows,
+        'rms_zero': zero, 'rms_own': own,
+        'ratio_own': {r: own[r] / zero[r] for r in names}, 'pairs': rows,
         'ratio_median': float(np.median(ratios)), 'ratio_worst': float(np.max(ratios)),
         'ratio_best': float(np.min(ratios)),
         'pairs_halved': int(np.count_nonzero(ratios <= TARGET_RATIO)),
