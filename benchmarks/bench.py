@@ -77,7 +77,8 @@ class Env:
     def __init__(self, domain: int) -> None:
         self.tmp = Path(tempfile.mkdtemp(prefix='ibnlf-bench-'))
         self.env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
-                        ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(self.tmp / 'log'))
+                        ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(self.tmp / 'log'),
+                        ROS_HOME=str(self.tmp / 'ros-home'))   # where ~/save_weights writes
         os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain))
         self.procs = []
 
@@ -189,7 +190,8 @@ def bench_blackout(quick: bool, domain: int) -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
     the same run) and while benchmarks/disturb.py sends parameter sets, 100k-point
-    references or service calls. Target: each worst gap within 5 ms of the baseline's."""
+    references, service calls or ~/save_weights calls (each writes the weights file).
+    Target: each worst gap within 5 ms of the baseline's."""
     e = Env(domain)
     n = 1500 if quick else 4000
     out: dict = {}
@@ -197,13 +199,14 @@ def bench_blackout(quick: bool, domain: int) -> dict:
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                  '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0'], 'controller')
         with _test_node(domain) as (node, ex):
-            for phase in ('none', 'params', 'reference', 'services', 'none_again'):
+            for phase in ('none', 'params', 'reference', 'services', 'save', 'none_again'):
                 d = None
                 if phase not in ('none', 'none_again'):
                     d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), phase,
                                  '600'], f'disturb-{phase}')
                     time.sleep(2.0)                    # let it connect and start
-                k0 = {'none': 0, 'params': 1, 'reference': 2, 'services': 3, 'none_again': 4}
+                k0 = {'none': 0, 'params': 1, 'reference': 2, 'services': 3, 'save': 5,
+                      'none_again': 4}
                 rtt = _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
                                    lambda k, base=k0[phase] * 10**7: _joint_state(base + k), n)
                 if d is not None:
@@ -216,7 +219,7 @@ def bench_blackout(quick: bool, domain: int) -> dict:
     # the baseline is taken before and after the disturbed phases; the worse one counts
     base = max(out['none']['max_us'], out['none_again']['max_us'])
     base99 = max(out['none']['p99_us'], out['none_again']['p99_us'])
-    for phase in ('params', 'reference', 'services'):
+    for phase in ('params', 'reference', 'services', 'save'):
         out[phase]['added_worst_gap_ms'] = (out[phase]['max_us'] - base) / 1e3
         out[phase]['added_p99_gap_ms'] = (out[phase]['p99_us'] - base99) / 1e3
     out['target_added_worst_gap_ms'] = 5.0

@@ -1,9 +1,10 @@
 """What a user does to a running controller, in a loop, for the blackout benchmark:
-``disturb.py params|reference|services SECONDS``.
+``disturb.py params|reference|services|save SECONDS``.
 
 - params: an atomic set of kw and kz every 20 ms (what `ros2 param set` sends), alternating;
 - reference: a 100,000-point reference (1 ms apart, the paper's sinusoid) every 1.5 s;
-- services: reset_adaptation and freeze_adaptation(false) every 20 ms.
+- services: reset_adaptation and freeze_adaptation(false) every 20 ms;
+- save: save_weights every 20 ms (each writes the weights file, in $ROS_HOME of the controller).
 Prints one line: how many it sent.
 """
 
@@ -75,6 +76,13 @@ def main() -> int:
             _call(node, r, Trigger.Request())
             _call(node, f, SetBool.Request(data=False))
             sent += 2
+            time.sleep(0.02)
+    elif mode == 'save':
+        c = node.create_client(Trigger, '/ibnlf_controller/save_weights')
+        c.wait_for_service(timeout_sec=10)
+        while time.monotonic() < end:
+            _call(node, c, Trigger.Request())
+            sent += 1
             time.sleep(0.02)
     print(f'disturb {mode}: sent {sent}', flush=True)
     node.destroy_node()
