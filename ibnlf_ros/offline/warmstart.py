@@ -16,6 +16,10 @@ The runs of phase 2 last ``--window`` s: the loop is causal, so they are the fir
 one robot per reference and start). The target of the general preset: the warm start halves
 that RMS (``ratio`` = warm / zero <= 0.5) for every pair.
 
+``--learn-on others`` starts each reference instead from weights learned on all the other
+references in turn (``learn`` s each, one run after the other): more of the box and more
+directions of motion than one reference covers.
+
 ``python -m ibnlf_ros.offline.warmstart [SCENARIO] [--seed 1] [--per-kind 1]`` prints the
 JSON (the pairs, the ratios, their median and worst, ``target_met``).
 """
@@ -58,12 +62,34 @@ def _run(sc: Scenario, specs, duration: float, limit, weights=None, keep: bool =
                           keep_weights=keep)
 
 
+def _learn_on_others(sc: Scenario, refs, learn: float, limit, say) -> dict:
+    """For each reference j, the weights of one run through all the others in turn (``learn``
+    s on each, in the suite's order, each from where the previous one left the weights, the
+    arm starting on each): {'W': (N, 3, l), 'p_hat': (N, 3)}, one chain per j, all chains as
+    one batch."""
+    n = len(refs)
+    orders = [[i for i in range(n) if i != j] for j in range(n)]
+    weights = None
+    for k in range(n - 1):
+        t0 = time.perf_counter()
+        log = _run(sc, [refs[orders[j][k]] for j in range(n)], learn, limit, weights=weights,
+                   keep=True)
+        weights = (log['final_weights']['W'], log['final_weights']['p_hat'])
+        say(f'chains, reference {k + 1} of {n - 1} ({learn:g} s): '
+            f'{time.perf_counter() - t0:.1f} s')
+    return {'W': weights[0], 'p_hat': weights[1]}
+
+
 def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_kind: int = 1,
                      kinds=KINDS, learn: float = 20.0, window: float = 4.0,
                      limit: float | None = 1000.0, directory: Path | None = None,
-                     progress=None) -> dict:
+                     progress=None, learn_on: str = 'one') -> dict:
     """Learn on each reference, start every other one from those weights and from zero;
-    the RMS ||z|| over the first ``window`` s of both (see the module docstring)."""
+    the RMS ||z|| over the first ``window`` s of both (see the module docstring).
+    ``learn_on='others'``: each reference starts instead from weights learned on all the
+    others in turn (``_learn_on_others``), beside the zero start."""
+    if learn_on not in ('one', 'others'):
+        raise ValueError(f"learn_on must be 'one' or 'others', got {learn_on!r}")
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     specs = suite(seed, per_kind, kinds, learn)
     names = [n for n, _ in specs]
@@ -78,30 +104,44 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
     late = np.sqrt(np.sum(s['sum_sq_z_late'], -1) / max(s['late_samples'], 1))
     say(f'learned on {n} references ({learn:g} s): {time.perf_counter() - t0:.1f} s')
     identity = scenario_weights_identity(sc)
+    chains = _learn_on_others(sc, refs, learn, limit, say) if learn_on == 'others' else None
     tmp = None
     if directory is None:
         tmp = tempfile.TemporaryDirectory(prefix='ibnlf-warmstart-')
         directory = Path(tmp.name)
     directory = Path(directory)
-    saved = []
-    for i, name in enumerate(names):
-        path = directory / f'{name}.weights.npz'
-        write_weights(path, log['final_weights']['W'][i], log['final_weights']['p_hat'][i],
-                      identity, info={'source': 'warmstart', 'reference': name,
-                                      'duration': learn})
+    def through_file(path, W, p_hat, info):
+        write_weights(path, W, p_hat, identity, info=info)
         w = read_weights(path, identity)                 # refused if it did not match
-        saved.append((w.W, w.p_hat))
+        return w.W, w.p_hat
+
+    saved = [through_file(directory / f'{name}.weights.npz', log['final_weights']['W'][i],
+                          log['final_weights']['p_hat'][i],
+                          {'source': 'warmstart', 'reference': name, 'duration': learn})
+             for i, name in enumerate(names)]
+    others = None if chains is None else [
+        through_file(directory / f'others-than-{name}.weights.npz', chains['W'][j],
+                     chains['p_hat'][j], {'source': 'warmstart', 'references':
+                                          [m for m in names if m != name], 'duration': learn})
+        for j, name in enumerate(names)]
     if tmp is not None:
         tmp.cleanup()
     # phase 2: every target from zero, from its own weights (the best a warm start can do:
     # the state its own 20 s left), then from every other reference's weights
-    pairs = [(None, j) for j in range(n)] + [(j, j) for j in range(n)] + \
-        [(i, j) for j in range(n) for i in range(n) if i != j]
+    pairs = [(None, j) for j in range(n)] + [(j, j) for j in range(n)]
+    if others is None:
+        pairs += [(i, j) for j in range(n) for i in range(n) if i != j]
+    else:
+        pairs += [(-1, j) for j in range(n)]             # -1: all the others in turn
     p = sc.controller_params
     l_ = saved[0][0].shape[1]
-    W0 = np.stack([np.full((3, l_), p.weight_initial) if i is None else saved[i][0]
-                   for i, _ in pairs])
-    P0 = np.stack([p.p_hat_initial if i is None else saved[i][1] for i, _ in pairs])
+
+    def start(i, j):
+        if i is None:
+            return np.full((3, l_), p.weight_initial), p.p_hat_initial
+        return others[j] if i == -1 else saved[i]
+    W0 = np.stack([start(i, j)[0] for i, j in pairs])
+    P0 = np.stack([start(i, j)[1] for i, j in pairs])
     t0 = time.perf_counter()
     log2 = _run(sc, [refs[j] for _, j in pairs], window, limit, weights=(W0, P0))
     s2 = log2['summary']
@@ -113,13 +153,14 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
     for k, (i, j) in enumerate(pairs):
         if i is None or i == j:
             continue
-        rows.append({'learned_on': names[i], 'reference': names[j],
+        rows.append({'learned_on': 'all others' if i == -1 else names[i], 'reference': names[j],
                      'rms_warm': float(rms[k]), 'rms_zero': zero[names[j]],
                      'ratio': float(rms[k]) / zero[names[j]],
                      'violations': int(s2['violations'][k])})
     ratios = np.array([r['ratio'] for r in rows])
     return {
-        'scenario': sc.name, 'seed': seed, 'per_kind': per_kind, 'learn_s': learn,
+        'scenario': sc.name, 'seed': seed, 'per_kind': per_kind, 'learn_on': learn_on,
+        'learn_s': learn,
         'window_s': window, 'effort_limit': limit, 'references': names,
         'learned_late_rms': dict(zip(names, late.tolist())),
         'learn_violations': dict(zip(names, s['violations'].tolist())),
@@ -148,10 +189,14 @@ def main(argv=None) -> int:
     ap.add_argument('--limit', type=float, default=1000.0, help='effort limits')
     ap.add_argument('--save-dir', type=Path, default=None,
                     help='keep the learned weights files here')
+    ap.add_argument('--learn-on', choices=('one', 'others'), default='one',
+                    help='one: each other reference of the suite (the target\'s pairs); '
+                         'others: all the other references in turn, one run per reference')
     a = ap.parse_args(argv)
     table = warm_start_table(a.scenario, a.seed, a.per_kind, a.kinds.split(','), a.learn,
                              a.window, a.limit, a.save_dir,
-                             progress=lambda m: print(f'warmstart: {m}', file=sys.stderr))
+                             progress=lambda m: print(f'warmstart: {m}', file=sys.stderr),
+                             learn_on=a.learn_on)
     print(json.dumps(table, indent=1))
     return 0
 
