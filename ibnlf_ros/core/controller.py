@@ -12,6 +12,9 @@ along the derivative computed at sample k-1, then the command is computed.
 ``step`` takes explicit time (dt) and never reads a clock. All arrays may carry one leading
 batch dimension (N robots simulated together); a single robot uses shape (n,) for q, dq (n
 joints, the kinematic model's) and (3,) for the reference.
+One robot (batch 1: the node, ``simulate``) takes the same expressions on Python floats for
+the 3-vectors (several times faster than numpy calls on (1, 3) arrays), and the basis's
+scalar path; the arrays path of a batch is the reference it is tested against to 1e-12.
 
 Any arm (issue 13, docs/history.md). The NN and the iBLF live in task space (3 axes), whatever the
 joint count n; only the map to the joints depends on the model: tau = J^T tau_x (19) for n = 3, and
