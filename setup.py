@@ -43,7 +43,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
-    package_data={'ibnlf_ros.offline.engine': ['engine.c']},   # BuildPy compiles it
+    package_data={'ibnlf_ros.offline.engine': ['engine.c'],    # BuildPy compiles it
+                  'ibnlf_ros.live': ['SceneUpdate.json']},
     cmdclass={'build_py': BuildPy, 'develop': Develop},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
@@ -52,6 +53,7 @@ setup(
         ('share/' + package_name + '/config/scenarios', glob('config/scenarios/*.yaml')),
         ('share/' + package_name + '/config/robots', glob('config/robots/*.urdf')),
         ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
+        ('share/' + package_name + '/config/foxglove', glob('config/foxglove/*.json')),
     ],
     install_requires=['setuptools'],
     zip_safe=False,                     # a shared library inside
@@ -67,6 +69,7 @@ setup(
             'reference = ibnlf_ros.entry:reference',
             'record = ibnlf_ros.entry:record',
             'play = ibnlf_ros.entry:play',
+            'live = ibnlf_ros.entry:live',
             'analyze = ibnlf_ros.analysis.analyze:main',
             'replay = ibnlf_ros.analysis.replay:main',
             'simulate = ibnlf_ros.offline.simulate:main',

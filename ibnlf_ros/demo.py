@@ -3,8 +3,10 @@
 Starts the recorder, the reference, the controller and the plant (lockstep) as separate
 processes, each in its own process group, waits until they are connected, runs the scenario
 to its end showing progress in sim time, stops everything with SIGINT to each group, then
-analyses the bag. DIR/bag/ holds the rosbag2 directory; DIR/ the report (metrics.json,
-figure.png) and DIR/logs/ the nodes' output.
+analyses the bag. With ``--live`` the live view (the ``live`` node, docs/live.md) serves the
+run to the Foxglove app on 127.0.0.1:8765 (``--live-host``, ``--live-port``). DIR/bag/
+holds the rosbag2 directory; DIR/ the report (metrics.json, figure.png) and DIR/logs/ the
+nodes' output.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ def _exe(name: str) -> list[str]:
     if cand.is_file() and os.access(cand, os.X_OK):
         return [str(cand)]
     modules = {'controller': 'ibnlf_ros.nodes.controller_node', 'plant': 'sim_plant.plant_node',
-               'reference': 'ibnlf_ros.nodes.reference_node', 'record': 'ibnlf_ros.bag.record'}
+               'reference': 'ibnlf_ros.nodes.reference_node', 'record': 'ibnlf_ros.bag.record',
+               'live': 'ibnlf_ros.live.node'}
     return [sys.executable, '-m', modules[name]]
 
 
@@ -120,7 +123,10 @@ def _wait(pred, timeout: float, what: str, spin) -> None:
 
 
 def run_demo(scenario: str, out: Path, duration: float | None = None,
-             startup_timeout: float = 60.0, stall_timeout: float = 60.0) -> dict:
+             startup_timeout: float = 60.0, stall_timeout: float = 60.0,
+             live: dict | None = None) -> dict:
+    """``live``: None, or the live view's {'host', 'port', 'wait_clients'}; with
+    ``wait_clients`` N > 0 the run starts once N clients have subscribed to it."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -143,7 +149,8 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
     node = rclpy.create_node('ibnlf_demo')
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    state = {'t': 0.0, 'ref': False, 'diag': '', 'matched': 0}
+    state = {'t': 0.0, 'ref': False, 'diag': '', 'matched': 0, 'live_url': None,
+             'live_clients': 0}
 
     def on_diag(m):
         # progress from the plant's 1 Hz diagnostics: a /clock subscriber here would let
@@ -160,6 +167,12 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
                         state['ref'] = True
                     if kv.key == 'outputs_matched':
                         state['matched'] = int(kv.value)
+            if st.name.startswith('ibnlf_live'):
+                for kv in st.values:
+                    if kv.key == 'url':
+                        state['live_url'] = kv.value
+                    if kv.key == 'subscribed_clients':
+                        state['live_clients'] = int(kv.value)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
     spin = lambda s: ex.spin_once(timeout_sec=s)  # noqa: E731
     t_wall0 = time.monotonic()
@@ -194,6 +207,9 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
         # to nobody)
         _wait(lambda: state['matched'] >= 1 or not L.alive('controller'), startup_timeout,
               'the recorder to be matched on the controller outputs', spin)
+        if live is not None:
+            _start_live(L, live, state, startup_timeout, spin)
+            result['live_url'] = state['live_url']
         L.start('plant', [*_exe('plant'), '--ros-args', '--params-file', params, '-p', dur,
                           '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=0.5'])
         print('demo: all nodes up; running', file=sys.stderr)
@@ -237,6 +253,25 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
     return result
 
 
+def _start_live(L: Launcher, live: dict, state: dict, timeout: float, spin) -> None:
+    """The live node, after the recorder is matched (its subscriptions must not count as
+    the recorder's); waits for its server and, if asked, for its clients."""
+    L.start('live', [*_exe('live'), '--host', str(live.get('host', '127.0.0.1')),
+                     '--port', str(live.get('port', 8765))])
+    _wait(lambda: state['live_url'] is not None or not L.alive('live'), timeout,
+          'the live view', spin)
+    if not L.alive('live'):
+        raise RuntimeError('the live view exited at start:\n' + L.tail('live'))
+    print(f'demo: live view on {state["live_url"]}: in Foxglove, Open connection > Foxglove '
+          'WebSocket (docs/live.md)', file=sys.stderr, flush=True)
+    n = int(live.get('wait_clients', 0))
+    if n > 0:
+        print(f'demo: waiting for {n} live client(s) to subscribe', file=sys.stderr,
+              flush=True)
+        _wait(lambda: state['live_clients'] >= n or not L.alive('live'), timeout,
+              f'{n} live client(s)', spin)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='demo', description=__doc__.split('\n\n')[0])
     ap.add_argument('--scenario', default='paper',
@@ -245,10 +280,25 @@ def main(argv=None) -> int:
     ap.add_argument('--out', type=Path, default=None,
                     help='output directory (default results/<scenario>-<time>)')
     ap.add_argument('--duration', type=float, default=None, help='override the duration [s]')
+    ap.add_argument('--live', action='store_true',
+                    help='serve the run live to the Foxglove app (docs/live.md)')
+    ap.add_argument('--live-host', default='127.0.0.1',
+                    help='address of the live view (default 127.0.0.1; another one lets '
+                         'anyone who reaches it watch and set gains)')
+    ap.add_argument('--live-port', type=int, default=8765,
+                    help='port of the live view (default 8765; 0: any free port)')
+    ap.add_argument('--live-wait', type=int, default=0, metavar='N',
+                    help='with --live: start the run once N clients subscribed (default 0)')
     a = ap.parse_args(argv)
+    if not 0 <= a.live_port <= 65535:
+        ap.error(f'--live-port must be in [0, 65535], got {a.live_port}')
+    if a.live_wait < 0:
+        ap.error(f'--live-wait must be >= 0, got {a.live_wait}')
+    live = ({'host': a.live_host, 'port': a.live_port, 'wait_clients': a.live_wait}
+            if a.live else None)
     out = a.out or Path('results') / f'{Path(a.scenario).stem}-{time.strftime("%Y%m%d-%H%M%S")}'
     try:
-        res = run_demo(a.scenario, out, a.duration)
+        res = run_demo(a.scenario, out, a.duration, live=live)
     except (ScenarioError, FileExistsError) as exc:
         print(f'demo: {exc}', file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 import signal
 
-__all__ = ['controller', 'plant', 'reference', 'record', 'play', 'early_signals']
+__all__ = ['controller', 'plant', 'reference', 'record', 'play', 'live', 'early_signals']
 
 early_signals: list[int] = []    # SIGINT/SIGTERM seen before the node's own handlers
 
@@ -50,3 +50,7 @@ def record() -> int:
 
 def play() -> int:
     return _run('ibnlf_ros.bag.play')
+
+
+def live() -> int:
+    return _run('ibnlf_ros.live.node')

@@ -42,7 +42,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 __all__ = ['DirectLoop', 'DirectCallbackGroup', 'HIGH_RATE_DEPTH', 'LOSSLESS_QOS', 'run_node',
-           'StartupError', 'stop_requested', 'locked', 'install_signal_handlers']
+           'StartupError', 'stop_requested', 'locked', 'install_signal_handlers', 'take_latest']
 
 # History depth of the 1 kHz publishers. A reliable KEEP_LAST writer overwrites what a slow
 # reader has not acknowledged yet; with the default 10 a recorder that stalls for 10 ms (GIL,
@@ -112,6 +112,19 @@ def _take(sub):
     """(message or bytes, message info dict) from a subscription, or None when it is empty."""
     with sub.handle:
         return sub.handle.take_message(sub.msg_type, sub.raw)
+
+
+def take_latest(sub):
+    """The newest (message or bytes, message info) queued on a subscription of a
+    ``DirectCallbackGroup``, the older ones dropped; None when nothing came. For a reader
+    that looks at a high-rate topic at its own pace (the live view at display rate) instead
+    of waking for every message."""
+    last = None
+    while True:
+        got = _take(sub)
+        if got is None:
+            return last
+        last = got
 
 
 class DirectLoop:
