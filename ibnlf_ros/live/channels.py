@@ -146,6 +146,8 @@ def change_message(stamp_ns: int, node: str, changed: dict, values: dict) -> dic
             'changed': changed, 'parameters': values}
 
 
+_PRIMITIVES = ('arrows', 'cubes', 'spheres', 'cylinders', 'lines', 'triangles', 'texts',
+               'models')
 _IDENTITY = {'position': _xyz((0, 0, 0)), 'orientation': {'x': 0.0, 'y': 0.0, 'z': 0.0,
                                                            'w': 1.0}}
 
@@ -164,7 +166,7 @@ def scene_update(stamp_ns: int, frame_id: str, kc, center, path, trail: Trail) -
     def entity(eid: str, **prims) -> dict:
         e = {'timestamp': t, 'frame_id': frame_id, 'id': eid, 'lifetime': zero,
              'frame_locked': False, 'metadata': []}
-        e.update(prims)
+        e.update({k: prims.get(k, []) for k in _PRIMITIVES})
         return e
 
     entities = []
