@@ -40,7 +40,7 @@ def _install_prefix() -> tuple[Path, str]:
 INSTALL, INSTALL_FOUND_BY = _install_prefix()
 LIB = INSTALL / 'lib' / 'ibnlf_ros'
 EXECUTABLES = ('controller', 'plant', 'reference', 'record', 'play', 'analyze', 'replay',
-               'simulate', 'demo', 'montecarlo', 'study')
+               'simulate', 'demo', 'montecarlo', 'study', 'live')
 _domains = itertools.count((os.getpid() * 7) % 90)
 
 

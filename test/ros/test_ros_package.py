@@ -21,6 +21,8 @@ def test_ament_index_finds_the_package_and_its_executables(tmp_path):
                          timeout=60, check=True).stdout.split()
     assert os.path.realpath(out[0]) == os.path.realpath(INSTALL)
     assert os.path.isfile(os.path.join(out[1], 'config', 'scenarios', 'paper.yaml'))
+    for layout in ('live.json', 'bag.json'):              # the Foxglove layouts
+        assert os.path.isfile(os.path.join(out[1], 'config', 'foxglove', layout)), layout
     for exe in EXECUTABLES:
         path = LIB / exe
         assert path.is_file() and os.access(path, os.X_OK), path
@@ -29,7 +31,7 @@ def test_ament_index_finds_the_package_and_its_executables(tmp_path):
 def test_installed_executables_answer_help(tmp_path):
     env = Procs(tmp_path, new_domain()).env
     for exe in ('simulate', 'analyze', 'demo', 'record', 'montecarlo', 'safety', 'play',
-                'replay', 'study'):
+                'replay', 'study', 'live'):
         r = subprocess.run([str(LIB / exe), '--help'], env=env, capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 0 and 'usage' in r.stdout, (exe, r.stderr)
