@@ -860,17 +860,67 @@ def bench_memory(quick: bool, domain: int, long_bag: Path | None) -> dict:
     return res
 
 
+def bench_live(quick: bool, domain: int) -> dict:
+    """The lockstep demo (recorder included) with ``--live`` and one client subscribed to
+    every channel, against the same demo without, alternating in the same run; the
+    real-time factor of each from the plant's summary (first state to the end)."""
+    sys.path.insert(0, str(ROOT / 'test'))
+    from live_client import FoxgloveClient
+    dur = 3.0 if quick else 8.0
+    reps = 1 if quick else 3
+    rtf = {'without': [], 'with_live': []}
+    received = []
+    for k in range(reps):
+        for mode in ('without', 'with_live'):
+            e = Env(domain)
+            out = e.tmp / 'run'
+            argv = [str(LIB / 'demo'), '--scenario', 'paper', '--duration', str(dur), '--out',
+                    str(out)]
+            if mode == 'with_live':
+                argv += ['--live', '--live-port', '0', '--live-wait', '1']
+            client = None
+            try:
+                p = e.start(argv, 'demo')
+                if mode == 'with_live':
+                    log = e.tmp / 'demo.log'
+                    end = time.monotonic() + 120
+                    while 'live view on ws://' not in log.read_text():
+                        if time.monotonic() > end or p.poll() is not None:
+                            raise RuntimeError('no live view:\n' + log.read_text()[-2000:])
+                        time.sleep(0.1)
+                    url = log.read_text().split('live view on ')[1].split(': ')[0]
+                    client = FoxgloveClient(url)
+                    client.wait(lambda c=client: len(c.channels) >= 15, 60, 'the channels')
+                    client.subscribe(sorted(c['topic'] for c in client.channels.values()))
+                p.wait(600)
+            finally:
+                e.stop_all()
+                if client is not None:
+                    received.append(sum(len(v) for v in client.messages.values()))
+                    client.close()
+            plant = (out / 'logs' / 'plant.log').read_text()
+            summary = json.loads(plant.split('plant summary: ')[-1].splitlines()[0])
+            rtf[mode].append(summary['sim_time'] / summary['run_wall'])
+            progress(f'  {mode} {k + 1}/{reps}: real-time factor {rtf[mode][-1]:.3f}')
+    med = {m: float(np.median(v)) for m, v in rtf.items()}
+    return {'sim_time_s': dur, 'runs_each': reps, 'real_time_factor': rtf,
+            'median_without': med['without'], 'median_with_live': med['with_live'],
+            'ratio': med['with_live'] / med['without'],
+            'pair_ratios': [b / a for a, b in zip(rtf['without'], rtf['with_live'])],
+            'messages_received_by_the_client': received, 'target_ratio': 0.9}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='benchmarks/run', description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
                     help='core offline fast pingpong blackout lockstep realtime recorder play '
-                    'analysis memory')
+                    'analysis memory live')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
     want = set(a.only or ['core', 'offline', 'fast', 'pingpong', 'blackout', 'lockstep',
-                          'realtime', 'recorder', 'play', 'analysis', 'memory'])
+                          'realtime', 'recorder', 'play', 'analysis', 'memory', 'live'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
@@ -920,6 +970,9 @@ def main(argv=None) -> int:
         progress('memory')
         long_bag = Path(out['analysis']['bag_path']) if 'analysis' in out else None
         out['memory'] = bench_memory(a.quick, domain + 5, long_bag)
+    if 'live' in want:
+        progress('live view: lockstep demo with --live and a subscribed client, and without')
+        out['live'] = bench_live(a.quick, domain + 9)
     out['total_s'] = time.perf_counter() - t_all
     text = json.dumps(out, indent=2)
     print(text)
