@@ -25,8 +25,9 @@ TIME = 0x02
 
 class FoxgloveClient:
     def __init__(self, url: str, timeout: float = 30.0) -> None:
-        self.ws = connect(url, subprotocols=SUBPROTOCOLS, max_size=None,
-                          open_timeout=timeout, compression=None)
+        self._cm = connect(url, subprotocols=SUBPROTOCOLS, max_size=None,
+                           open_timeout=timeout, compression=None)
+        self.ws = self._cm.__enter__()
         self.subprotocol = self.ws.subprotocol
         self.cond = threading.Condition()
         self.server_info: dict | None = None
@@ -136,5 +137,5 @@ class FoxgloveClient:
         return {p['name']: p.get('value') for p in reply['parameters']}
 
     def close(self) -> None:
-        self.ws.close()
+        self._cm.__exit__(None, None, None)
         self._thread.join(10.0)

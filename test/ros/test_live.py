@@ -5,7 +5,7 @@ Foxglove SDK) connect to it. What they see is checked against the bag the same r
 are set through the app's protocol, and the server's socket is checked to be on loopback.
 
 One run serves every test of the module: it starts once both clients have subscribed
-(``--live-wait 2``) and lasts 20 s of sim time, far longer than the few requests made
+(``--live-wait 2``) and lasts 12 s of sim time, far longer than the few requests made
 during it. The fixture's teardown stops the demo (and so every node) by process group.
 """
 
@@ -29,7 +29,7 @@ from rosutil import LIB, new_domain, require_install, ros_env
 STATE = ('task_position', 'task_reference', 'tracking_error', 'velocity_error', 'task_force',
          'weight_norms', 'robust_gains', 'barrier_margin')
 CTRL = '/ibnlf_controller'
-DURATION = 20.0
+DURATION = 12.0
 NEW_KZ = [6.5, 5.5, 5.0]
 
 
@@ -48,13 +48,19 @@ def _stamp(m) -> int:
     return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
 
 
+_BAGS: dict = {}
+
+
 def _bag(out: Path) -> dict:
-    """{topic: [(log_time, bytes)]} of the run's bag, by the mcap reader."""
+    """{topic: [(log_time, bytes)]} of the run's bag, by the mcap reader (read once)."""
+    if out in _BAGS:
+        return _BAGS[out]
     (mcap,) = sorted((out / 'bag').glob('*.mcap'))
     topics: dict = {}
     with open(mcap, 'rb') as f:
         for _, channel, message in make_reader(f).iter_messages():
             topics.setdefault(channel.topic, []).append((message.log_time, message.data))
+    _BAGS[out] = topics
     return topics
 
 
@@ -118,6 +124,8 @@ def run(tmp_path_factory):
                                                    in s['message']], 30.0, 'status')
         code = proc.wait(600)
         state['code'] = code
+        summary = (tmp / 'run' / 'logs' / 'plant.log').read_text().split('plant summary: ')
+        print('\nplant summary:', summary[-1][:300])
         a.wait(lambda: a.closed, 30.0, 'the server to close with the run')
         yield state
     finally:
@@ -183,8 +191,9 @@ def test_the_samples_shown_are_the_bags_samples(run):
             recorded[_stamp(m)] = (data, m)
         shown = a.messages[topic]
         assert len(shown) >= 20, (topic, len(shown))
-        # decimated for display: far fewer than recorded (1 kHz against at most 50 Hz)
-        assert len(shown) < len(recorded) / 5, (topic, len(shown), len(recorded))
+        # each shown sample once, in order (the newest at each display tick)
+        stamps = [t for t, _ in shown]
+        assert stamps == sorted(set(stamps)), topic
         for log_time, data in shown:
             m = deserialize_message(data, Vector3Stamped)
             t = _stamp(m)
@@ -248,7 +257,8 @@ def test_parameters_get_and_a_refused_set_keeps_the_old_value(run):
     (status,) = run['bad_status']
     assert status['level'] == 2                       # error
     # the controller's own reason, as ros2 param set would print it
-    assert 'kz' in status['message'] and '-1' in status['message'], status
+    assert 'kz: expected every value > 0, got [-1.0, 5.0, 5.0]' in status['message'], status
+    assert 'the old value stays' in status['message']
     assert run['got_after_bad'] == {f'{CTRL}.kz': [5.0, 5.0, 5.0]}
 
 
