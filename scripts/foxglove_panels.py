@@ -119,7 +119,7 @@ def draw(layout: dict, messages: dict, out: Path, title: str, extra: dict) -> Pa
             ax.set_title(name, fontsize=8)
             ax.tick_params(labelsize=5)
         else:
-            ax = fig.add_axes((box[0] - 0.02, box[1], box[2] + 0.02, box[3] + 0.02))
+            ax = fig.add_axes((x + 0.004, y * 0.95 + 0.012, w - 0.012, h * 0.95 - 0.02))
             ax.set_axis_off()
             ax.add_patch(plt.Rectangle((0, 0), 1, 1, fill=False, lw=0.6,
                                        transform=ax.transAxes))
@@ -232,7 +232,7 @@ def live(cap: Path, out: Path) -> None:
     print(out)
 
 
-def bag(path: Path, out: Path) -> None:
+def bag(path: Path, out: Path, label: str) -> None:
     from mcap.reader import make_reader
 
     from ibnlf_ros.live import channels as C
@@ -283,8 +283,8 @@ def bag(path: Path, out: Path) -> None:
         ptext.append(f'stamp {ev.stamp.sec + ev.stamp.nanosec * 1e-9:.3f} s: kc '
                      f'{list(vals["kc"].double_array_value)} kz '
                      f'{list(vals["kz"].double_array_value)}')
-    draw(bag_layout(), msgs, out, f'config/foxglove/bag.json on {Path(path).name}: the '
-         "paper's Fig. 1 from the bag's own topics (drawn from the bag)",
+    draw(bag_layout(), msgs, out, f'config/foxglove/bag.json on {label}: the paper\'s '
+         "Fig. 1 from the bag's own topics (drawn from the bag)",
          {'scene_entities': ents, 'text': {'RawMessages!params': '\n'.join(ptext)}})
     print(out)
 
@@ -301,13 +301,14 @@ def main() -> int:
     a3 = sub.add_parser('bag')
     a3.add_argument('bag', type=Path)
     a3.add_argument('--out', type=Path, required=True)
+    a3.add_argument('--label', default=None, help='what the bag is, for the title')
     a = ap.parse_args()
     if a.cmd == 'capture':
         capture(a.out, a.duration)
     elif a.cmd == 'live':
         live(a.capture, a.out)
     else:
-        bag(a.bag, a.out)
+        bag(a.bag, a.out, a.label or str(a.bag))
     return 0
 
 

@@ -21,7 +21,8 @@ from pathlib import Path
 
 __all__ = ['STATE_TOPICS', 'FORWARDED', 'DERIVED', 'stamp_ns_of_cdr', 'time_json',
            'ParameterSets', 'Trail', 'bounds_message', 'change_message', 'scene_update',
-           'scene_schema', 'BOUNDS_SCHEMA', 'CHANGE_SCHEMA', 'check_rate', 'dumps']
+           'scene_schema', 'BOUNDS_SCHEMA', 'CHANGE_SCHEMA', 'check_rate', 'dumps',
+           'point_json', 'points_json']
 
 # the controller's state topics (docs/topics.md): ~/<name>, geometry_msgs/Vector3Stamped
 STATE_TOPICS = ('task_position', 'task_reference', 'tracking_error', 'velocity_error',
@@ -114,20 +115,37 @@ class ParameterSets:
 
 
 class Trail:
-    """The last ``size`` end-effector positions shown (one per shown sample)."""
+    """The last ``size`` end-effector positions shown (one per shown sample), each kept with
+    its JSON text, so that a scene costs a join, not a serialisation of the whole trail."""
 
     def __init__(self, size: int) -> None:
         if not (isinstance(size, int) and size >= 2):
             raise ValueError(f'the trail needs at least 2 points, got {size!r}')
         self.points: deque = deque(maxlen=size)
+        self.texts: deque = deque(maxlen=size)
 
     def add(self, stamp_ns: int, xyz: Sequence[float]) -> None:
+        p = tuple(float(v) for v in xyz)
+        if not all(math.isfinite(v) for v in p):
+            return
         if self.points and self.points[-1][0] >= stamp_ns:
             if self.points[-1][0] > stamp_ns:     # time went back: a new run, a new trail
                 self.points.clear()
+                self.texts.clear()
             else:
                 return
-        self.points.append((stamp_ns, tuple(float(v) for v in xyz)))
+        self.points.append((stamp_ns, p))
+        self.texts.append(point_json(p))
+
+
+def point_json(p: Sequence[float]) -> str:
+    """A foxglove.Point3 as JSON text (finite floats: repr is valid JSON)."""
+    x, y, z = (float(v) for v in p[:3])
+    return f'{{"x":{x!r},"y":{y!r},"z":{z!r}}}'
+
+
+def points_json(points) -> str:
+    return '[' + ','.join(point_json(p) for p in points) + ']'
 
 
 def _xyz(v: Sequence[float]) -> dict:
@@ -152,14 +170,19 @@ _IDENTITY = {'position': _xyz((0, 0, 0)), 'orientation': {'x': 0.0, 'y': 0.0, 'z
                                                            'w': 1.0}}
 
 
-def _line(points, color, thickness: float) -> dict:
+_POINTS = '"@points@"'
+
+
+def _line(color, thickness: float) -> dict:
     return {'type': 0, 'pose': _IDENTITY, 'thickness': thickness, 'scale_invariant': True,
-            'points': [_xyz(p) for p in points], 'color': color, 'colors': [], 'indices': []}
+            'points': _POINTS[1:-1], 'color': color, 'colors': [], 'indices': []}
 
 
-def scene_update(stamp_ns: int, frame_id: str, kc, center, path, trail: Trail) -> dict:
-    """foxglove.SceneUpdate: the box (translucent cube), the accepted path (blue line) and
-    the end-effector trail (green line) with its head (a sphere), all in ``frame_id``."""
+def scene_update(stamp_ns: int, frame_id: str, kc, center, path_json: str | None,
+                 trail: Trail) -> bytes:
+    """foxglove.SceneUpdate as JSON: the box (translucent cube), the accepted path (blue
+    line; ``path_json`` from ``points_json``) and the end-effector trail (green line) with
+    its head (a sphere), all in ``frame_id``. The point lists are spliced in as text."""
     t = time_json(stamp_ns)
     zero = {'sec': 0, 'nsec': 0}                # lifetime 0: until replaced
 
@@ -169,24 +192,30 @@ def scene_update(stamp_ns: int, frame_id: str, kc, center, path, trail: Trail) -
         e.update({k: prims.get(k, []) for k in _PRIMITIVES})
         return e
 
-    entities = []
+    entities, splices = [], []
     if kc is not None:
         entities.append(entity('constraint_box', cubes=[{
             'pose': {'position': _xyz(center), 'orientation': _IDENTITY['orientation']},
             'size': _xyz([2.0 * k for k in kc]),
             'color': {'r': 1.0, 'g': 0.3, 'b': 0.2, 'a': 0.25}}]))
-    if path:
+    if path_json:
         entities.append(entity('reference_path', lines=[
-            _line(path, {'r': 0.1, 'g': 0.4, 'b': 1.0, 'a': 1.0}, 2.0)]))
-    pts = [p for _, p in trail.points]
-    if pts:
+            _line({'r': 0.1, 'g': 0.4, 'b': 1.0, 'a': 1.0}, 2.0)]))
+        splices.append(path_json)
+    if trail.points:
+        head = trail.points[-1][1]
         entities.append(entity('end_effector', lines=[
-            _line(pts, {'r': 0.1, 'g': 0.8, 'b': 0.2, 'a': 1.0}, 3.0)],
-            spheres=[{'pose': {'position': _xyz(pts[-1]),
+            _line({'r': 0.1, 'g': 0.8, 'b': 0.2, 'a': 1.0}, 3.0)],
+            spheres=[{'pose': {'position': _xyz(head),
                                'orientation': _IDENTITY['orientation']},
                       'size': _xyz((0.03, 0.03, 0.03)),
                       'color': {'r': 0.1, 'g': 0.8, 'b': 0.2, 'a': 1.0}}]))
-    return {'deletions': [], 'entities': entities}
+        splices.append('[' + ','.join(trail.texts) + ']')
+    parts = dumps({'deletions': [], 'entities': entities}).decode().split(_POINTS)
+    out = [parts[0]]
+    for text, rest in zip(splices, parts[1:]):
+        out += [text, rest]
+    return ''.join(out).encode()
 
 
 def dumps(msg: dict) -> bytes:

@@ -116,8 +116,8 @@ def _fig1_rows(stamp: str, bounds_topic: str, tau: tuple[str, str]) -> tuple[dic
     return panels, rows
 
 
-def _scene_3d(topics: dict) -> dict:
-    return {'foxglovePanelTitle': '3D: the box, the accepted path, the end-effector trail',
+def _scene_3d(topics: dict, title: str) -> dict:
+    return {'foxglovePanelTitle': title,
             'followTf': 'world', 'followMode': 'follow-none',
             'cameraState': {'distance': 3.0, 'perspective': True, 'phi': 55.0,
                             'thetaOffset': 45.0, 'target': [0, 0, 0],
@@ -143,7 +143,8 @@ def live_layout() -> dict:
         'Plot!phat': _plot('p_hat_i', [_series(f'{C}/robust_gains.vector.{ax}',
                                                f'p_hat_{i + 1}', stamp)
                                        for i, ax in enumerate(AXES)]),
-        '3D!scene': _scene_3d({'/live/scene': {'visible': True}}),
+        '3D!scene': _scene_3d({'/live/scene': {'visible': True}},
+                              '3D: the box, the accepted path, the end-effector trail'),
         'Parameters!gains': {'foxglovePanelTitle': 'Gains of /ibnlf_controller (set here: '
                                                    'validated by the controller)'},
         'RawMessages!changes': {'foxglovePanelTitle': 'Parameter sets in force, with their '
@@ -170,7 +171,8 @@ def bag_layout() -> dict:
     panels, rows = _fig1_rows(stamp, SCRIPT_TOPIC, ('/joint_states.effort[{i}]',
                                                     '(applied, joint_states effort)'))
     panels['3D!markers'] = _scene_3d({f'{C}/constraint_box': {'visible': True},
-                                      f'{C}/reference_path': {'visible': True}})
+                                      f'{C}/reference_path': {'visible': True}},
+                                     '3D: the box and the accepted path (markers)')
     panels['RawMessages!params'] = {'foxglovePanelTitle': 'Parameter sets in force',
                                     'topicPath': f'{C}/parameters_in_effect',
                                     'diffEnabled': False, 'diffMethod': 'custom',

@@ -190,7 +190,7 @@ class LiveNode(Node):
         self._lock = threading.Lock()           # executor thread vs. the loop and the SDK
         self.sets = C.ParameterSets()
         self.trail = C.Trail(opts.trail)
-        self.path: list = []
+        self.path_json: str | None = None           # the accepted path, as JSON points
         self.frame_id = 'world'
         self.shown = 0
         self.forwarded = 0
@@ -300,18 +300,19 @@ class LiveNode(Node):
             return
         with self._lock:
             s = self.sets.latest() or {}
-            path = self.path
+            path = self.path_json
         msg = C.scene_update(self._last_t, self.frame_id, s.get('kc'),
                              s.get('box_center', [0.0, 0.0, 0.0]), path, self.trail)
-        self.ch_scene.log(C.dumps(msg), log_time=self._last_t)
+        self.ch_scene.log(msg, log_time=self._last_t)
 
     def _on_diagnostics(self, raw: bytes) -> None:
         self._forward('/diagnostics', raw)
 
     def _on_path(self, raw: bytes) -> None:
         m = deserialize_message(raw, Marker)
+        text = C.points_json([(p.x, p.y, p.z) for p in m.points])
         with self._lock:
-            self.path = [(p.x, p.y, p.z) for p in m.points]
+            self.path_json = text
         self._forward('reference_path', raw)
 
     def _on_in_effect(self, raw: bytes) -> None:

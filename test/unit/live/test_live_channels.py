@@ -117,9 +117,9 @@ def test_the_scene_is_a_valid_foxglove_scene_update():
     trail = C.Trail(10)
     for k in range(4):
         trail.add(k * 1_000_000, (0.1 * k, 0.2, 0.3))
-    msg = json.loads(C.dumps(C.scene_update(3_000_000, 'world', [0.25, 1.3, 1.3],
-                                            [0.0, 0.0, 0.0], [(0, 0, 0), (0.1, 0.2, 0.3)],
-                                            trail)))
+    path = C.points_json([(0, 0, 0), (0.1, 0.2, 0.3)])
+    msg = json.loads(C.scene_update(3_000_000, 'world', [0.25, 1.3, 1.3], [0.0, 0.0, 0.0],
+                                    path, trail))
     assert _conforms(msg, schema) is None, _conforms(msg, schema)
     ents = {e['id']: e for e in msg['entities']}
     assert ents['constraint_box']['cubes'][0]['size'] == pytest.approx(
@@ -136,8 +136,16 @@ def test_the_scene_is_a_valid_foxglove_scene_update():
 
 
 def test_the_scene_without_a_set_or_path_has_only_what_is_known():
-    msg = C.scene_update(0, 'world', None, [0, 0, 0], [], C.Trail(2))
+    msg = json.loads(C.scene_update(0, 'world', None, [0, 0, 0], None, C.Trail(2)))
     assert msg == {'deletions': [], 'entities': []}
+
+
+def test_the_trail_keeps_finite_points_only_and_its_text_is_json():
+    t = C.Trail(4)
+    t.add(1, (0.1, float('nan'), 0.0))
+    t.add(2, (1e-300, -2.5, 3.0))
+    assert [p for _, p in t.points] == [(1e-300, -2.5, 3.0)]
+    assert json.loads(t.texts[0]) == {'x': 1e-300, 'y': -2.5, 'z': 3.0}
 
 
 @pytest.mark.parametrize('value, kind, field, expected', [
