@@ -209,3 +209,15 @@ def test_only_the_live_node_loads_the_foxglove_sdk():
     r = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == 'ok', r.stderr
+
+
+def test_demo_refuses_bad_live_options_before_starting_anything(capsys, tmp_path):
+    from ibnlf_ros.demo import main
+    for argv, said in ((['--live', '--live-port', '70000'],
+                        '--live-port must be in [0, 65535], got 70000'),
+                       (['--live', '--live-wait', '-1'], '--live-wait must be >= 0, got -1')):
+        with pytest.raises(SystemExit) as e:
+            main(argv + ['--out', str(tmp_path / 'out')])
+        assert e.value.code == 2
+        assert said in capsys.readouterr().err
+    assert not (tmp_path / 'out').exists()
