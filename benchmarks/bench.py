@@ -870,6 +870,7 @@ def bench_live(quick: bool, domain: int) -> dict:
     reps = 1 if quick else 3
     rtf = {'without': [], 'with_live': []}
     received = []
+    cpu: dict = {}
     for k in range(reps):
         for mode in ('without', 'with_live'):
             e = Env(domain)
@@ -892,7 +893,9 @@ def bench_live(quick: bool, domain: int) -> dict:
                     client = FoxgloveClient(url)
                     client.wait(lambda c=client: len(c.channels) >= 15, 60, 'the channels')
                     client.subscribe(sorted(c['topic'] for c in client.channels.values()))
-                p.wait(600)
+                cpu_s = _cpu_while(p, out / 'logs' / 'pids.json')
+                for name, sec in cpu_s.items():
+                    cpu.setdefault(mode, {}).setdefault(name, []).append(sec)
             finally:
                 e.stop_all()
                 if client is not None:
@@ -907,7 +910,30 @@ def bench_live(quick: bool, domain: int) -> dict:
             'median_without': med['without'], 'median_with_live': med['with_live'],
             'ratio': med['with_live'] / med['without'],
             'pair_ratios': [b / a for a, b in zip(rtf['without'], rtf['with_live'])],
-            'messages_received_by_the_client': received, 'target_ratio': 0.9}
+            'messages_received_by_the_client': received,
+            'cpu_s_per_sim_s': {m: {n: float(np.median(v)) / dur for n, v in per.items()}
+                                for m, per in cpu.items()},
+            'target_ratio': 0.9}
+
+
+def _cpu_while(p, pids_file: Path) -> dict:
+    """Wait for ``p``; the CPU seconds (user + system) each demo child had used when last
+    seen alive (polled every 0.2 s from /proc)."""
+    tick = os.sysconf('SC_CLK_TCK')
+    last: dict = {}
+    while p.poll() is None:
+        try:
+            pids = json.loads(pids_file.read_text())
+        except (OSError, ValueError):
+            pids = {}
+        for name, pid in pids.items():
+            try:
+                f = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+                last[name] = (int(f[11]) + int(f[12])) / tick
+            except (OSError, IndexError, ValueError):
+                pass
+        time.sleep(0.2)
+    return last
 
 
 def main(argv=None) -> int:

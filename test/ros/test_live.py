@@ -25,6 +25,7 @@ from mcap.reader import make_reader
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.serialization import deserialize_message
 from rosutil import LIB, new_domain, require_install, ros_env
+from visualization_msgs.msg import Marker
 
 STATE = ('task_position', 'task_reference', 'tracking_error', 'velocity_error', 'task_force',
          'weight_norms', 'robust_gains', 'barrier_margin')
@@ -285,3 +286,47 @@ def test_an_accepted_set_comes_into_force_live_and_in_the_bag(run):
     # the analysis splits the run there: two segments, the second with the new kz
     metrics = json.loads((run['tmp'] / 'run' / 'metrics.json').read_text())
     assert metrics.get('comparison') is True and len(metrics['runs']) == 2, metrics.keys()
+
+
+def test_live_bridges_a_controller_started_on_its_own(tmp_path):
+    """``ros2 run ibnlf_ros live`` beside a running system: a controller in a namespace,
+    started by itself (no plant, so no samples), and the live node told its name. The app
+    sees its latched box, gets and sets its parameters (a read-only one refused with the
+    controller's reason), and the node stops cleanly on SIGINT."""
+    from rosutil import Procs
+    procs = Procs(tmp_path, new_domain())
+    try:
+        procs.start('controller', 'controller', '--ros-args', '-r', '__ns:=/arm', '-p',
+                    'kz:=[4.0, 4.0, 4.0]')
+        procs.start('live', 'live', '--port', '0', '--controller', '/arm/ibnlf_controller')
+        log = tmp_path / 'live.log'
+        end = time.monotonic() + 60
+        while not re.search(r'on (ws://127\.0\.0\.1:\d+)', log.read_text()):
+            assert procs.procs['live'].poll() is None, log.read_text()
+            assert time.monotonic() < end, log.read_text()
+            time.sleep(0.1)
+        url = re.search(r'on (ws://127\.0\.0\.1:\d+)', log.read_text()).group(1)
+        c = FoxgloveClient(url)
+        try:
+            box = '/arm/ibnlf_controller/constraint_box'
+            c.subscribe([box])
+            c.wait(lambda: c.count(box) >= 1, 60, 'the latched box')
+            m = deserialize_message(c.messages[box][0][1], Marker)
+            assert (m.scale.x, m.scale.y, m.scale.z) == (0.5, 2.6, 2.6)   # 2 kc, defaults
+            name = '/arm/ibnlf_controller.'
+            got = c.get_parameters([name + 'kz', name + 'nn.nodes'], 'g')
+            assert got == {name + 'kz': [4.0, 4.0, 4.0], name + 'nn.nodes': 512}
+            assert c.set_parameters({name + 'kz': [3, 3, 3]}, 's1') == {
+                name + 'kz': [3.0, 3.0, 3.0]}        # integers taken as doubles, as ros2 param
+            assert c.set_parameters({name + 'nn.nodes': 64}, 's2') == {name + 'nn.nodes': 512}
+            refusal = c.wait(lambda: [s for s in c.statuses if 'nn.nodes' in s['message']],
+                             30, 'the refusal of a read-only parameter')
+            assert refusal[0]['level'] == 2 and 'read-only' in refusal[0]['message'], refusal
+            assert c.set_parameters({'/other.kz': [1.0, 1.0, 1.0]}, 's3') == {}
+            assert any('no such parameter of /arm/ibnlf_controller' in s['message']
+                       for s in c.statuses)
+        finally:
+            c.close()
+        assert procs.stop('live') == 0
+    finally:
+        procs.stop_all()
