@@ -196,6 +196,9 @@ class LiveNode(Node):
         self.forwarded = 0
         self._subs: dict[int, set] = {}         # client id -> subscribed channel ids
         self._last_t: int | None = None
+        # latched on the ROS side, so latched here: what a newly subscribed client gets
+        self._latched: dict[str, list] = {}     # channel topic -> [(raw, log_time)]
+        self._resend: set[int] = set()          # channel ids subscribed since the last poll
 
         ctx = foxglove.Context()
         self.ctx = ctx
@@ -238,14 +241,15 @@ class LiveNode(Node):
         self.ch_changes = json_channel('/live/parameter_changes', 'ibnlf_ros.ParameterChange',
                                        C.dumps(C.CHANGE_SCHEMA))
         self.ch_scene = json_channel('/live/scene', 'foxglove.SceneUpdate', C.scene_schema())
+        self._by_id = {ch.id(): ch for ch in (*self._fwd.values(), self.ch_changes)}
 
         self.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
                                  DIAG_QOS, raw=True)
         self.create_subscription(ParameterEvent, f'{self.ctrl}/parameters_in_effect',
                                  self._on_in_effect, PARAMETERS_QOS, raw=True)
         self.create_subscription(Marker, f'{self.ctrl}/constraint_box',
-                                 lambda raw: self._forward('constraint_box', raw), LATCHED_QOS,
-                                 raw=True)
+                                 lambda raw: self._forward('constraint_box', raw, latch=1),
+                                 LATCHED_QOS, raw=True)
         self.create_subscription(Marker, f'{self.ctrl}/reference_path', self._on_path,
                                  LATCHED_QOS, raw=True)
         self.set_cli = self.create_client(SetParameters, f'{self.ctrl}/set_parameters')
@@ -260,15 +264,40 @@ class LiveNode(Node):
             f'Foxglove WebSocket); state channels at {opts.rate:g} Hz')
 
     # -- forwarding -------------------------------------------------------------------------
-    def _forward(self, rel: str, raw: bytes, log_time: int | None = None) -> None:
+    def _forward(self, rel: str, raw: bytes, log_time: int | None = None,
+                 latch: int = 0) -> None:
+        """Forward ``raw``; ``latch`` > 0 keeps the last ``latch`` messages for clients that
+        subscribe later."""
         # in the samples' time base (sim or wall time), so the app orders them with the samples
         if log_time is None:
             log_time = self._last_t if self._last_t is not None else 0
-        self._fwd[rel].log(raw, log_time=log_time)
+        self._log(self._fwd[rel], raw, log_time, latch)
         self.forwarded += 1
+
+    def _log(self, ch, raw: bytes, log_time: int, latch: int = 0) -> None:
+        ch.log(raw, log_time=log_time)
+        if latch:
+            with self._lock:
+                kept = self._latched.setdefault(ch.topic(), [])
+                kept.append((raw, log_time))
+                del kept[:-latch]
+
+    def _send_latched(self) -> None:
+        """The latched messages again, on each channel a client subscribed to since the last
+        poll (the SDK sends to every subscriber of a channel: an earlier one gets them twice,
+        as a latched ROS topic repeats itself to a late subscriber)."""
+        with self._lock:
+            ids, self._resend = self._resend, set()
+            todo = [(self._by_id[i], list(self._latched.get(self._by_id[i].topic(), [])))
+                    for i in ids if i in self._by_id]
+        for ch, kept in todo:
+            for raw, log_time in kept:
+                ch.log(raw, log_time=log_time)
 
     def _poll(self) -> None:
         """Every 1/rate s: the newest sample of each state topic, forwarded as it came."""
+        if self._resend:
+            self._send_latched()
         x = None
         t_max = None
         for name, sub, ch in self._state:
@@ -313,7 +342,7 @@ class LiveNode(Node):
         text = C.points_json([(p.x, p.y, p.z) for p in m.points])
         with self._lock:
             self.path_json = text
-        self._forward('reference_path', raw)
+        self._forward('reference_path', raw, latch=1)
 
     def _on_in_effect(self, raw: bytes) -> None:
         """A parameter set came into force at the sample its stamp names."""
@@ -323,8 +352,9 @@ class LiveNode(Node):
         with self._lock:
             first = len(self.sets) == 0
             changed = self.sets.add(t, values)
-        self._forward('parameters_in_effect', raw, log_time=t)
-        self.ch_changes.log(C.dumps(C.change_message(t, m.node, changed, values)), log_time=t)
+        self._forward('parameters_in_effect', raw, log_time=t, latch=PARAMETERS_QOS.depth)
+        self._log(self.ch_changes, C.dumps(C.change_message(t, m.node, changed, values)), t,
+                  latch=PARAMETERS_QOS.depth)
         if first or not changed:
             return
         self.server.publish_parameter_values(
@@ -409,7 +439,8 @@ class LiveNode(Node):
             (chans.add if on else chans.discard)(channel)
             if not chans:
                 del self._subs[client]
-        self.loop.wake()
+            if on:
+                self._resend.add(channel)
 
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
