@@ -40,7 +40,7 @@ def _install_prefix() -> tuple[Path, str]:
 INSTALL, INSTALL_FOUND_BY = _install_prefix()
 LIB = INSTALL / 'lib' / 'ibnlf_ros'
 EXECUTABLES = ('controller', 'plant', 'reference', 'record', 'play', 'analyze', 'replay',
-               'simulate', 'demo', 'montecarlo', 'study')
+               'simulate', 'demo', 'montecarlo', 'study', 'live')
 # ROS domains 100-199, 100 per run: a test takes the next one. Under pytest-xdist each worker
 # (PYTEST_XDIST_WORKER=gwN of PYTEST_XDIST_WORKER_COUNT) has its own slice of them, so two
 # tests that run at once never share a domain; the start within the slice varies with the pid,
