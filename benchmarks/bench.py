@@ -1032,7 +1032,8 @@ def main(argv=None) -> int:
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
     want = set(a.only or ['core', 'offline', 'fast', 'general', 'pingpong', 'blackout',
-                          'lockstep', 'realtime', 'recorder', 'play', 'analysis', 'memory', 'live'])
+                          'lockstep', 'realtime', 'recorder', 'play', 'analysis', 'memory',
+                          'live'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
