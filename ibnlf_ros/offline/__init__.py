@@ -1,2 +1,3 @@
 """Offline runs, no ROS: ``simulate``, the studies (``study``, ``montecarlo``, ``safety``) on one
-driver (``driver``, ``draws``, ``summary``, ``progress``) and the compiled engine (``engine``)."""
+driver (``driver``, ``draws``, ``summary``, ``progress``), the reference suite and the warm-start
+measurement (``references``, ``warmstart``) and the compiled engine (``engine``)."""
