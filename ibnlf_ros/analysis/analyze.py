@@ -2,8 +2,11 @@
 
 Each BAG is a rosbag2 directory (or a bare .mcap file) recorded from a run of the controller.
 A truncated MCAP (after a SIGKILL or power loss) is recovered and the recovery reported.
-Writes DIR/figure.png (Fig. 1: x with +-kc, z, tau, |W_i|), DIR/metrics.json (docs/bags.md,
-section 5) and prints the table, with the messages the recorder lost. Several bags, or one
+Writes DIR/figure.png (Fig. 1: x with +-kc, z, tau, |W_i|), DIR/learning.png (how learning
+went: |W_i| and the late RMS ||z|| over time, the RMS over the window that ends at each
+time), DIR/metrics.json (docs/bags.md, section 5; its ``learning`` holds the late RMS of
+consecutive windows counted back from the end) and prints the table, with the messages the
+recorder lost and the learning line. Several bags, or one
 bag whose gains changed during the run, give a side-by-side comparison table and an
 overlaid figure; metrics.json then holds a list under ``runs``.
 
@@ -40,8 +43,15 @@ from ..bag.reader import (
     open_run,
 )
 from ..core.metrics import DEFAULT_WINDOW
-from .report import format_comparison, format_table, write_figure, write_metrics
-from .streaming import Envelope, StreamingMetrics
+from .report import (
+    format_comparison,
+    format_learning,
+    format_table,
+    write_figure,
+    write_learning_figure,
+    write_metrics,
+)
+from .streaming import Envelope, LearningCurve, StreamingMetrics
 
 __all__ = ['load_run', 'analyze', 'main', 'REQUIRED_TOPICS', 'PARAMS_SUFFIX', 'GAIN_PARAMS']
 
@@ -151,6 +161,7 @@ class _Segment:
         self.index, self.kc, self.changes = index, np.asarray(kc, dtype=float), changes
         self.center = np.zeros(3) if center is None else np.asarray(center, dtype=float)
         self.metrics = StreamingMetrics(self.kc, window, self.center)
+        self.learning = LearningCurve(window)
         self.bin_size = bin_size
         self.env = None                  # x, x_ref, z, tau (one per joint), |W|: first rows
         self.t_start: float | None = None
@@ -161,6 +172,7 @@ class _Segment:
             self.t_start = float(t[0])
         z = rows['x'] - rows['x_ref']
         self.metrics.add(t, rows['x'], rows['x_ref'], rows['tau'], rows['weight_norms'])
+        self.learning.add(t - self.t_start, z, rows['weight_norms'])
         if self.env is None:
             self.joints = rows['tau'].shape[1]
             self.env = Envelope(self.bin_size, 12 + self.joints)
@@ -298,14 +310,15 @@ class _Run:
                 f'{label}#{k}' + (' ' + ','.join(s.changes) if s.changes else '')
             m = s.metrics.result(scenario or label, extra={
                 'label': name, 'source': str(self.path), 't_start': s.t_start,
-                **({'law': str(law)} if law else {})})
+                **({'law': str(law)} if law else {}), 'learning': s.learning.summary()})
             if self.recovered is not None:
                 m['recovered'] = self.recovered
             t, v = s.env.series()
             n = s.joints
             series = {'t': t, 'x': v[:, 0:3], 'x_ref': v[:, 3:6], 'z': v[:, 6:9],
                       'tau': v[:, 9:9 + n], 'weight_norms': v[:, 9 + n:12 + n], 'kc': s.kc,
-                      'box_center': s.center, 'label': name, 'envelope': s.env.b > 1}
+                      'box_center': s.center, 'label': name, 'envelope': s.env.b > 1,
+                      'learning': s.learning.curve(), 'windows': m['learning']}
             out.append((m, series))
         return out
 
@@ -547,6 +560,7 @@ def analyze(paths, out: Path, window: float = DEFAULT_WINDOW, scenario: str = ''
     write_metrics(out / 'metrics.json', doc)
     title = items[0]['label'] if len(items) == 1 else f'{len(items)} runs'
     write_figure(out / 'figure.png', series, title=f'{title} (from bag)')
+    write_learning_figure(out / 'learning.png', series, title=f'{title} (from bag)')
     wall = time.perf_counter() - t0
     return {'items': items, 'runs': runs, 'wall': wall,
             'messages': sum(r['messages'] for r in runs)}
@@ -605,6 +619,8 @@ def main(argv=None) -> int:
         print(format_table(items[0]))
     else:
         print(format_comparison(items))
+    for m in items:
+        print(format_learning(m))
     for run in res['runs']:
         lost = run['lost_messages']
         if lost:
@@ -613,7 +629,7 @@ def main(argv=None) -> int:
         else:
             print(f'analyze: {run["source"]}: the recorder reports no lost messages')
     print(f'analyze: {res["messages"]} messages in {res["wall"]:.2f} s; wrote '
-          f'{a.out / "metrics.json"} and {a.out / "figure.png"}')
+          f'{a.out / "metrics.json"}, {a.out / "figure.png"} and {a.out / "learning.png"}')
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Reports: the four-panel figure of the paper's Fig. 1, the metrics file and the table.
+"""Reports: the four-panel figure of the paper's Fig. 1, the learning figure, the metrics file
+and the tables.
 
 I/O only; the numbers come from ``ibnlf_ros.core.metrics``.
 """
@@ -11,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['envelope_series', 'write_figure', 'write_metrics', 'format_table', 'format_comparison']
+__all__ = ['envelope_series', 'write_figure', 'write_learning_figure', 'write_metrics',
+           'format_table', 'format_comparison', 'format_learning']
 
 AXES = ('x1', 'x2', 'x3')
 MAX_POINTS = 20_000
@@ -47,6 +49,22 @@ def format_table(m: Mapping) -> str:
         vals = m.get(key, [None] * 3)
         lines.append(f'{label:<24}' + ''.join(f'{_fmt(v):>12}' for v in vals))
     return '\n'.join(lines)
+
+
+def format_learning(m: Mapping, most: int = 8) -> str:
+    """One line: the late RMS ||z|| of consecutive windows counted back from the end (at most
+    ``most``, the first and the last ones), and the weight norms at the end."""
+    lg = m.get('learning')
+    if not lg or not lg.get('rms_z'):
+        return f"learning {m.get('label', '')}: no samples"
+    r = lg['rms_z']
+    shown = [f'{v:.2g}' for v in r]
+    if len(shown) > most:
+        shown = shown[:most // 2] + ['...'] + shown[-(most // 2):]
+    wn = ', '.join(f'{v:.4g}' for v in lg['weight_norms'][-1])
+    gain = f' (first / last {r[0] / r[-1]:.3g}x)' if r[-1] > 0 and len(r) > 1 else ''
+    return (f"learning {m.get('label', '')}: RMS |z| of each {lg['window']:g} s window, from "
+            f"the start [m]: {', '.join(shown)}{gain}; final |W_i| {wn}")
 
 
 def format_comparison(items: Sequence[Mapping]) -> str:
@@ -180,6 +198,67 @@ def write_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
                         hspace=0.32, wspace=0.22)
     path = Path(path)
     # zlib level 1: a fifth of the encoding time of the default 6, a file about 10 % larger
+    fig.savefig(path, dpi=110, pil_kwargs={'compress_level': 1})
+    plt.close(fig)
+    return path
+
+
+def write_learning_figure(path: Path, runs: Sequence[Mapping], title: str = '') -> Path:
+    """How learning went, per run: (a) |W_i| over time; (b) the late RMS ||z|| over time (the
+    RMS over the window that ends at each time, log scale; dotted while the run is shorter
+    than a window), each consecutive window's RMS marked and the last one labelled."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, (aw, az) = plt.subplots(1, 2, figsize=(13, 4.6))
+    colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
+    styles = ('-', '--', ':')
+    window = None
+    for r, run in enumerate(runs):
+        if not run.get('envelope'):
+            run = envelope_series(run, MAX_POINTS // 2)
+        c = colors[r % len(colors)]
+        lab = run.get('label', '')
+        env = bool(run.get('envelope'))
+        t = np.asarray(run['t'])
+        for i in range(3):          # one run: a colour per axis; several: a colour per run
+            one = len(runs) == 1
+            _line(aw, t, np.asarray(run['weight_norms'])[:, i], env,
+                  color=colors[i] if one else c, ls='-' if one else styles[i], lw=1.1,
+                  label=f'|W_{i + 1}|' if one else f'|W_{i + 1}| {lab}'.strip())
+        lc = run['learning']
+        window = lc['window']
+        rms = np.where(lc['rms_z'] > 0, lc['rms_z'], np.nan)
+        # dotted while the window reaches back past the start (up to the first whole window)
+        short = lc['t'] < window - 0.5 * lc['bin']
+        first = int(np.argmin(short)) if not short.all() else short.size - 1
+        az.plot(lc['t'][:first + 1], rms[:first + 1], color=c, lw=1.0, ls=':')
+        az.plot(lc['t'][first:], rms[first:], color=c, lw=1.2, label=lab or None)
+        w = run.get('windows')
+        if w and w['rms_z']:
+            az.plot(w['t_end'], w['rms_z'], 'o', color=c, ms=4,
+                    label=f'each {window:g} s window' if r == 0 else None)
+            az.annotate(f'last {window:g} s: {w["rms_z"][-1]:.2g} m',
+                        (w['t_end'][-1], w['rms_z'][-1]), xytext=(-8, -6),
+                        textcoords='offset points', ha='right', va='top', fontsize=8,
+                        color=c)
+    aw.set_title('(a) weight norms |W_i|' + ('' if len(runs) == 1 else
+                 ' (solid i = 1, dashed 2, dotted 3)'), fontsize=9)
+    aw.set_xlabel('t [s]')
+    aw.grid(True, lw=0.3)
+    aw.legend(fontsize=7, loc='best', ncol=max(1, min(len(runs), 3)))
+    az.set_yscale('log')
+    az.set_title(f'(b) late RMS ‖z‖ over time: the RMS over the {window:g} s before t [m]',
+                 fontsize=9)
+    az.set_xlabel('t [s]')
+    az.grid(True, which='major', lw=0.3)
+    az.legend(fontsize=7, loc='best')
+    if title:
+        fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.99, top=0.86 if title else 0.92, bottom=0.12,
+                        wspace=0.18)
+    path = Path(path)
     fig.savefig(path, dpi=110, pil_kwargs={'compress_level': 1})
     plt.close(fig)
     return path

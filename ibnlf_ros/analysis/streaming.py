@@ -6,6 +6,8 @@ concatenated blocks (sums differ only by rounding, below 1e-12 relative). It hol
 samples that can still fall in the late window (the last ``window`` seconds), so its memory
 grows with the window, never with the run. ``Envelope`` keeps the min and max of each column
 per bin of a fixed number of samples, so a figure drawn from it still shows every spike.
+``LearningCurve`` follows how learning went: RMS ||z|| over the preceding window at every
+1/16 of a window, and ||W_i|| there, in bins whose count grows with the run but stays bounded.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import numpy as np
 
 from ..core.metrics import DEFAULT_WINDOW, SETTLE_FRACTION
 
-__all__ = ['StreamingMetrics', 'Envelope']
+__all__ = ['StreamingMetrics', 'Envelope', 'LearningCurve']
 
 
 class StreamingMetrics:
@@ -173,3 +175,103 @@ class Envelope:
         if self.b == 1:
             return t[:, 0], lo
         return t.reshape(-1), np.stack([lo, hi], axis=1).reshape(-1, self.cols)
+
+
+class LearningCurve:
+    """The late RMS ||z|| over time and the weight norms, from blocks fed in time order.
+
+    Time (from the first sample) is cut into bins of ``window / PER_WINDOW`` s; each bin keeps
+    the sum of ||z||^2, its sample count, and the time and ||W_i|| of its last sample. At the
+    end of every bin the curve gives the RMS ||z|| over the last ``PER_WINDOW`` bins (one
+    window), which is the late RMS the run would have had if it had stopped there. A run longer
+    than ``MAX_BINS`` bins merges pairs of bins (the bin doubles, a window spans half as many
+    bins, down to one), so the memory stays bounded whatever the run's length.
+    """
+
+    PER_WINDOW = 16
+    MAX_BINS = 1 << 17
+
+    def __init__(self, window: float) -> None:
+        self.window = float(window)
+        self.per = self.PER_WINDOW
+        self.bin = self.window / self.per
+        self.t0: float | None = None
+        self.sum = np.zeros(0)
+        self.n = np.zeros(0, dtype=np.int64)
+        self.t_last = np.full(0, np.nan)
+        self.wn = np.full((0, 3), np.nan)
+
+    def _grow(self, size: int) -> None:
+        if size <= self.sum.size:
+            return
+        extra = max(size, 2 * self.sum.size) - self.sum.size
+        self.sum = np.r_[self.sum, np.zeros(extra)]
+        self.n = np.r_[self.n, np.zeros(extra, dtype=np.int64)]
+        self.t_last = np.r_[self.t_last, np.full(extra, np.nan)]
+        self.wn = np.vstack([self.wn, np.full((extra, 3), np.nan)])
+
+    def _merge(self) -> None:
+        """Pairs of bins into one: the bin doubles."""
+        m = self.sum.size + self.sum.size % 2
+        self._grow(m)
+        self.sum = self.sum[0::2] + self.sum[1::2]
+        self.n = self.n[0::2] + self.n[1::2]
+        later = ~np.isnan(self.t_last[1::2])
+        self.t_last = np.where(later, self.t_last[1::2], self.t_last[0::2])
+        self.wn = np.where(later[:, None], self.wn[1::2], self.wn[0::2])
+        self.bin *= 2.0
+        self.per = max(1, self.per // 2)
+
+    def add(self, t, z, wn) -> None:
+        t = np.asarray(t, dtype=float)
+        if t.size == 0:
+            return
+        if self.t0 is None:
+            self.t0 = float(t[0])
+        while (t[-1] - self.t0) / self.bin >= self.MAX_BINS:
+            self._merge()
+        k = np.floor((t - self.t0) / self.bin).astype(np.int64)
+        size = int(k[-1]) + 1
+        self._grow(size)
+        zz = np.sum(np.square(np.asarray(z, dtype=float)), axis=1)
+        self.sum[:size] += np.bincount(k, weights=zz, minlength=size)
+        self.n[:size] += np.bincount(k, minlength=size)
+        last = np.flatnonzero(np.r_[k[1:] != k[:-1], True])      # each bin's last sample
+        self.t_last[k[last]] = t[last]
+        self.wn[k[last]] = np.asarray(wn, dtype=float)[last]
+
+    def _used(self) -> int:
+        return int(np.flatnonzero(self.n)[-1]) + 1 if np.any(self.n) else 0
+
+    def curve(self) -> dict:
+        """At the end of every bin with samples: t [s from the first sample], the RMS ||z||
+        over the window that ends there (``rms_z``; shorter at the start), ||W_i||."""
+        used = self._used()
+        cs = np.r_[0.0, np.cumsum(self.sum[:used])]
+        cn = np.r_[0, np.cumsum(self.n[:used])]
+        e = np.arange(1, used + 1)
+        b = np.maximum(e - self.per, 0)
+        keep = self.n[:used] > 0
+        rms = np.sqrt((cs[e] - cs[b]) / np.maximum(cn[e] - cn[b], 1))
+        return {'t': (self.t_last[:used] - self.t0)[keep], 'rms_z': rms[keep],
+                'weight_norms': self.wn[:used][keep], 'window': self.window, 'bin': self.bin}
+
+    def summary(self) -> dict:
+        """Consecutive windows from the first sample, the last one taking a remainder shorter
+        than half a window (a run of 20.000 s gives [0, 4), ..., [16, 20]: the last is the late
+        window of the metrics): their ends [s from the first sample], RMS ||z||, ||W_i|| there.
+        """
+        used = self._used()
+        edges = list(range(0, used, self.per)) + [used]
+        if len(edges) > 2 and edges[-1] - edges[-2] < self.per / 2:
+            del edges[-2]
+        ends, rms, wns = [], [], []
+        for b, e in zip(edges[:-1], edges[1:]):
+            n = int(np.sum(self.n[b:e]))
+            if n:
+                j = b + int(np.flatnonzero(self.n[b:e])[-1])
+                ends.append(float(self.t_last[j] - self.t0))
+                rms.append(float(np.sqrt(np.sum(self.sum[b:e]) / n)))
+                wns.append(self.wn[j].tolist())
+        return {'window': self.window, 'bin': self.bin, 't_end': ends, 'rms_z': rms,
+                'weight_norms': wns}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -78,7 +79,7 @@ def simulate_chunk(sc: Scenario, draws: dict, settings: RunSettings, index: int 
     sl = settings.runs_of(index, len(draws['payload']))
     if settings.noise_seed is not None:
         plant = dict(sc.plant, noise_seed=int(settings.noise_seed) * NOISE_SEED_STRIDE + index)
-        sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, plant, sc.reference)
+        sc = dataclasses.replace(sc, plant=plant)     # keeps a per-run reference suite
     q0 = draws['q0'][sl]
     dist = ((draws['d'][sl], draws['t_on'][sl], draws['t_off'][sl]) if settings.disturb
             else None)

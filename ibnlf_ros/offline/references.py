@@ -36,8 +36,8 @@ import numpy as np
 from ibnlf_ros.core.reference import check_inside, make_reference
 from ibnlf_ros.scenario import Scenario, load_scenario
 
-__all__ = ['KINDS', 'R_MIN', 'suite', 'learning_off', 'run_references', 'learning_table',
-           'format_table', 'main']
+__all__ = ['KINDS', 'R_MIN', 'suite', 'for_runs', 'fits_suite', 'with_references',
+           'learning_off', 'run_references', 'learning_table', 'format_table', 'main']
 
 KINDS = ('circle', 'lissajous', '3axis', 'tour')
 R_MIN = 0.5              # [m] every reference keeps sqrt(x2^2 + x3^2) >= R_MIN
@@ -118,6 +118,38 @@ def suite(seed: int = 0, per_kind: int = 2, kinds=KINDS, duration: float = 20.0)
     return out
 
 
+def for_runs(seed: int, runs: int, duration: float = 20.0) -> list:
+    """[(name, reference parameters)] of ``runs`` runs: run i gets kind KINDS[i % 4] and draw
+    i // 4 of that kind from ``suite(seed)``, so the reference of a run depends on the seed,
+    its index and the duration only, never on how many runs there are."""
+    if not isinstance(runs, int) or runs < 0:
+        raise ValueError(f'runs must be an integer >= 0, got {runs!r}')
+    per = suite(seed, math.ceil(runs / len(KINDS)), KINDS, duration) if runs else []
+    n = len(per) // len(KINDS)
+    return [per[(i % len(KINDS)) * n + i // len(KINDS)] for i in range(runs)]
+
+
+def fits_suite(sc: Scenario) -> str | None:
+    """Why the suite cannot run on ``sc`` (it is drawn for the RRP arm in the paper's box,
+    about the origin), or None."""
+    p = sc.controller_params
+    if sc.controller.get('robot', 'rrp') != 'rrp' or sc.plant.get('model', 'rrp') != 'rrp':
+        return (f'the reference suite is drawn for the RRP arm; scenario {sc.name} has robot '
+                f'{sc.controller.get("robot")!r}, plant model {sc.plant.get("model", "rrp")!r}')
+    if not (np.allclose(p.kc, KC) and not np.any(p.box_center)):
+        return (f'the reference suite is drawn for the box kc = {KC.tolist()} about the origin '
+                f'(36); scenario {sc.name} has kc = {p.kc.tolist()}, box_center = '
+                f'{p.box_center.tolist()}')
+    return None
+
+
+def with_references(sc: Scenario, specs) -> Scenario:
+    """``sc`` with one reference per robot of a batch (``specs``: reference parameters, each
+    merged over the scenario's own)."""
+    return _Stacked(sc.name, sc.path, sc.duration, sc.controller, sc.plant, sc.reference,
+                    refs=tuple(dict(sc.reference, **s) for s in specs))
+
+
 def learning_off(sc: Scenario) -> Scenario:
     """The same law and gains with the paper's leaky NN (no learning to speak of): every nn.*
     parameter at its default, then the paper's NN, Gamma and sigma."""
@@ -166,8 +198,7 @@ def run_references(sc: Scenario, specs, law: str = 'iblf', window: float = 4.0,
     if limit is not None:
         plant['effort_limit'] = [float(limit)] * 3
         ctrl['effort_limit'] = [float(limit)] * 3
-    st = _Stacked(sc.name, sc.path, sc.duration, ctrl, plant, sc.reference,
-                  refs=tuple(dict(sc.reference, **s) for s in specs))
+    st = with_references(dataclasses.replace(sc, controller=ctrl, plant=plant), specs)
     q0, dq0 = _start_on(st, specs)
     log = simulate_batch(st, q0=q0, dq0=dq0, record=False, law=law, freeze_diverged=True)
     s = log['summary']

@@ -13,9 +13,20 @@ Dask cluster as one task (``--address`` of its scheduler, or a local cluster on 
 and gets the very same numbers back.
 
 References (``--reference``): ``scenario`` (the file's), ``graze`` (the scenario's sinusoid
-stretched until it passes within 3 % of the bound on every axis) or ``waypoints`` (a
+stretched until it passes within 3 % of the bound on every axis), ``waypoints`` (a
 rest-to-rest tour of the corners of a square at 0.7 kc in the (x2, x3) plane), both about
-box_center.
+box_center, or ``suite``: a seeded random smooth reference per run, from the reference suite
+of ``references.py`` (run i: a circle, Lissajous curve, three-axis reference or waypoint tour
+by i mod 4, each inside 0.9 kc by the exact check; the RRP arm in the paper's box only).
+
+The learning table (``--reference suite``): on the references of the first ``--learning``
+runs (8 by default), each model-free law (iblf, blf, nn of ``--laws``) runs with the
+scenario's NN and with learning off (the paper's leaky NN, ``references.learning_off``), and
+computed torque with the true model (``ctc``) gives the model-based floor; every run starts on
+its reference, with effort limits 1000, no payload, disturbance or noise (the conditions of
+the learning targets, whatever ``--limit`` and ``--noise``), and reports the late RMS ||z||
+(the last 4 s) and its violations. Its columns are cached under DIR/chunks/ as the chunks
+are, and it is appended to DIR/table.md and written to summary.json (``learning``).
 
 A URDF scenario (e.g. ``panda``) runs every law on the URDF plant (Pinocchio, a payload per
 run), under its own effort limits unless ``--limit`` is given; ``pd`` and ``ctc`` get the
@@ -44,22 +55,27 @@ from pathlib import Path
 
 import numpy as np
 
-from ibnlf_ros.core.baselines import LAWS
+from ibnlf_ros.core.baselines import LAWS, MODEL_FREE_LAWS
 from ibnlf_ros.core.errors import ScenarioError
+from ibnlf_ros.core.reference import check_inside, make_reference
 from ibnlf_ros.scenario import Scenario, load_scenario
 from sim_plant.config import PlantConfig
 
-from . import driver
+from . import driver, references
 from .draws import draw_feasible, is_rrp, with_limits
 from .progress import ProgressBar
 from .summary import FIGURES, figures
 
 __all__ = ['StudySpec', 'REFERENCES', 'ENGINES', 'study_scenario', 'run_chunk', 'run_study',
-           'summarise', 'write_outputs', 'cvar', 'main']
+           'run_references', 'learning_scenario', 'learning_columns', 'run_learning',
+           'learning_rows', 'learning_markdown', 'meets_target', 'summarise', 'write_outputs',
+           'cvar', 'main']
 
-REFERENCES = ('scenario', 'graze', 'waypoints')
+REFERENCES = ('scenario', 'graze', 'waypoints', 'suite')
 ENGINES = ('local', 'dask')
 GRAZE = 0.97             # graze: peak |x_d,i| = GRAZE kc_i
+LEARNING_LIMIT = 1000.0  # the learning table's effort limits (the learning targets')
+LEARNING_REFS = 8        # references in the learning table by default (2 of each kind)
 RUN_KEYS = FIGURES        # the per-run figures of a chunk (summary.figures), saved and tabled
 
 
@@ -76,6 +92,7 @@ class StudySpec:
     reference: str = 'scenario'
     compiled: bool = False        # iblf chunks on the compiled engine (agrees to ~1e-9);
     #                               'c' and 'numba' (the removed engine's name) mean True
+    learning: int = LEARNING_REFS  # --reference suite: references in the learning table
 
     def __post_init__(self) -> None:
         for name in ('runs', 'chunk'):
@@ -95,6 +112,9 @@ class StudySpec:
             raise ValueError(f"compiled must be False, True, 'numba' or 'c', got "
                              f'{self.compiled!r}')
         object.__setattr__(self, 'compiled', bool(self.compiled))
+        if not isinstance(self.learning, int) or self.learning < 0:
+            raise ValueError(f'learning must be an integer >= 0 (references in the learning '
+                             f'table), got {self.learning!r}')
 
     @property
     def chunks(self) -> int:
@@ -110,6 +130,8 @@ class StudySpec:
     def key(self) -> dict:
         d = asdict(self)
         d['noise'] = list(self.noise)
+        if self.reference != 'suite':      # the manifests of earlier studies stay valid
+            del d['learning']
         return d
 
 
@@ -152,19 +174,50 @@ def study_scenario(spec: StudySpec) -> Scenario:
     sc = with_limits(base, spec.limit, spec.noise, spec.duration or base.duration, spec.seed)
     sc = Scenario(sc.name, sc.path, sc.duration, sc.controller, sc.plant,
                   _reference(sc, spec.reference))
+    if spec.reference == 'suite':
+        why = references.fits_suite(sc)
+        if why is None and spec.compiled:
+            why = ('--compiled runs one reference for every run; --reference suite runs the '
+                   'numpy path: run without --compiled')
+        if why is not None:
+            raise ScenarioError(f'--reference suite: {why}')
+        for name, r in _suite(spec, sc.duration):       # each inside the box, exactly
+            try:
+                check_inside(make_reference(dict(sc.reference, **r)),
+                             sc.controller_params.kc, 0.0, sc.duration)
+            except ValueError as exc:
+                raise ScenarioError(f'--reference suite: reference {name}: {exc}') from None
+        return sc
     if spec.compiled:
         from .engine.batch import unsupported
         why = unsupported(sc)
         if why is not None:     # refused here, not by the first chunk with a traceback
             raise ScenarioError(f'--compiled: {why} (scenario {base.name}): run without '
                                 f'--compiled')
-    from ibnlf_ros.core.reference import check_inside
     check_inside(sc.make_reference(), sc.controller_params.kc, 0.0, sc.duration,
                  sc.controller_params.box_center)
     return sc
 
 
 _DRAWS: dict = {}
+_SUITES: dict = {}
+
+
+def _suite(spec: StudySpec, duration: float) -> list:
+    """--reference suite: [(name, reference parameters)] of every run (seeded by the seed)."""
+    k = (spec.seed, spec.runs, spec.learning, float(duration))
+    if k not in _SUITES:
+        _SUITES.clear()
+        _SUITES[k] = references.for_runs(spec.seed, max(spec.runs, spec.learning), duration)
+    return _SUITES[k]
+
+
+def run_references(spec: StudySpec) -> list:
+    """The suite's references of the study's runs, [(name, reference parameters)], run i
+    first (``--reference suite`` only)."""
+    if spec.reference != 'suite':
+        raise ValueError(f"run references exist for --reference suite, got {spec.reference!r}")
+    return _suite(spec, study_scenario(spec).duration)[:spec.runs]
 
 
 def _draws(spec: StudySpec, sc: Scenario) -> dict:
@@ -191,6 +244,8 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
     draws = _draws(spec, sc)
     settings = spec.settings(law)
     sl = settings.runs_of(index, spec.runs)
+    if spec.reference == 'suite':                   # this chunk's runs, each its reference
+        sc = references.with_references(sc, [r for _, r in _suite(spec, sc.duration)[sl]])
     log = driver.simulate_chunk(sc, draws, settings, index, progress)
     s = log['summary']
     out = figures(s, PlantConfig(sc.plant).dt)
@@ -205,6 +260,97 @@ def run_chunk(spec: StudySpec, law: str, index: int, progress=None) -> dict:
         out['track_x'] = s['track_x']
         out['track_x_ref'] = s['track_x_ref']
     return out
+
+
+def learning_scenario(spec: StudySpec) -> Scenario:
+    """The scenario of the learning table: the file's, at the study's duration, with effort
+    limits ``LEARNING_LIMIT`` on both sides and no noise, payload or disturbance."""
+    base = load_scenario(spec.scenario, spec.duration)
+    return with_limits(base, LEARNING_LIMIT, (0.0, 0.0), spec.duration or base.duration)
+
+
+def learning_columns(laws) -> list:
+    """[(label, law, learning)] of the learning table: every model-free law of ``laws`` with
+    the scenario's NN ('on') and with learning off ('off'), then ctc ('model')."""
+    cols = []
+    for law in laws:
+        if law in MODEL_FREE_LAWS:
+            cols += [(law, law, 'on'), (f'{law}-off', law, 'off')]
+    return cols + [('ctc', 'ctc', 'model')] if cols else []
+
+
+def run_learning(spec: StudySpec, laws, out: Path, stream=None) -> dict | None:
+    """The learning table's runs (``--reference suite``), each column cached as
+    DIR/chunks/learning-LABEL.npz: {'references': [(name, parameters)], 'columns': {label:
+    {'late_rms', 'violations', 'diverged'} (N,)}, 'computed': columns run now}; None when
+    there is nothing to run."""
+    cols = learning_columns(laws)
+    if spec.reference != 'suite' or spec.learning == 0 or not cols:
+        return None
+    sc = learning_scenario(spec)
+    refs = _suite(spec, sc.duration)[:spec.learning]
+    specs = [r for _, r in refs]
+    out = Path(out)
+    done, computed = {}, 0
+    for label, law, kind in cols:
+        path = out / 'chunks' / f'learning-{label}.npz'
+        if not path.exists():
+            t0 = time.perf_counter()
+            r = references.run_references(references.learning_off(sc) if kind == 'off' else sc,
+                                          specs, law=law, limit=LEARNING_LIMIT)
+            _save(path, r)
+            computed += 1
+            if stream is not None:
+                stream.write(f'study: learning table: {label} on {len(specs)} references, '
+                             f'{time.perf_counter() - t0:.1f} s\n')
+        done[label] = dict(np.load(path))
+    return {'references': refs, 'columns': done, 'computed': computed}
+
+
+def meets_target(on: float, off: float, violations: int) -> bool:
+    """The learning target on a held-out reference: late RMS at least 20x below learning off
+    or below 2 mm, whichever is larger; never above learning off; no violations."""
+    return bool(on <= max(off / 20.0, 2e-3) and on <= off and violations == 0)
+
+
+def learning_rows(learning: dict) -> list:
+    """One row per model-free law and reference: its late RMS with learning on and off, ctc's,
+    the gain off/on, the violations and whether the learning target is met."""
+    cols = learning['columns']
+    rows = []
+    for law in [c for c in cols if c in MODEL_FREE_LAWS]:
+        on, off, ctc = cols[law], cols[f'{law}-off'], cols['ctc']
+        for i, (name, _) in enumerate(learning['references']):
+            a, b = float(on['late_rms'][i]), float(off['late_rms'][i])
+            rows.append({'law': law, 'reference': name, 'kind': name.split('-')[0],
+                         'late_rms': a, 'late_rms_off': b,
+                         'late_rms_ctc': float(ctc['late_rms'][i]),
+                         'gain': b / a if a > 0 else math.inf,
+                         'violations': int(on['violations'][i]),
+                         'violations_off': int(off['violations'][i]),
+                         'violations_ctc': int(ctc['violations'][i]),
+                         'meets_target': meets_target(a, b, int(on['violations'][i]))})
+    return rows
+
+
+def learning_markdown(spec: StudySpec, rows: list, duration: float) -> str:
+    held = ('' if spec.seed != 0 else ' Seed 0 draws the references the `general` preset was '
+            'tuned on: use another seed for held-out references.')
+    lines = [f'## learning: late RMS ‖z‖ (the last 4 s of {duration:g} s), {spec.learning} '
+             f'references of seed {spec.seed}, start on the reference, effort limits '
+             f'{LEARNING_LIMIT:g}, no noise or disturbance; off = the same law with the '
+             f"paper's leaky NN, ctc = computed torque with the true model.{held}", '',
+             '| law | reference | learning on [m] | learning off [m] | off / on | ctc [m] | '
+             'violations on / off / ctc | target |', '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        lines.append(f'| {r["law"]} | {r["reference"]} | {r["late_rms"]:.3g} | '
+                     f'{r["late_rms_off"]:.3g} | {r["gain"]:.3g}× | {r["late_rms_ctc"]:.2g} | '
+                     f'{r["violations"]} / {r["violations_off"]} / {r["violations_ctc"]} | '
+                     f'{"met" if r["meets_target"] else "**not met**"} |')
+    met = sum(r['meets_target'] for r in rows)
+    lines += ['', f'Target (≤ max(off / 20, 2 mm), ≤ off, 0 violations) met on {met} of '
+                  f'{len(rows)}.']
+    return '\n'.join(lines) + '\n'
 
 
 def _save(path: Path, data: dict) -> None:
@@ -273,7 +419,8 @@ def run_study(spec: StudySpec, laws, out: Path, engine: str = 'local', address=N
         for k in ('track_t', 'track_x', 'track_x_ref'):
             res[k] = parts[0][k]
         results[law] = res
-    return {'results': results, 'computed': len(todo)}
+    learning = run_learning(spec, laws, out, stream)
+    return {'results': results, 'computed': len(todo), 'learning': learning}
 
 
 def _run_on_dask(spec: StudySpec, todo, out: Path, address, bar) -> None:
@@ -362,7 +509,8 @@ def table_markdown(table: dict) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict:
+def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict,
+                  learning: dict | None = None) -> dict:
     out = Path(out)
     sc = study_scenario(spec)
     draws = _draws(spec, sc)
@@ -377,10 +525,18 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict) -> dict
     driver.write_csv(out / 'runs.csv', header, rows)
     summary = dict(meta, scenario=sc.name, spec=spec.key(), duration=sc.duration,
                    effort_limit=sc.controller_params.effort_limit.tolist(), laws=table)
+    text = table_markdown(table)
+    if learning is not None:
+        rows = learning_rows(learning)
+        summary['learning'] = {'effort_limit': LEARNING_LIMIT, 'window': 4.0, 'rows': rows,
+                               'references': dict(learning['references'])}
+        text += '\n' + learning_markdown(spec, rows, sc.duration)
+    if spec.reference == 'suite':
+        summary['references'] = dict(run_references(spec))
     driver.write_json(out / 'summary.json', summary)
     head = (f'{sc.name}, {spec.runs} runs of {sc.duration:g} s, reference {spec.reference}, '
             f'effort_limit {sc.controller_params.effort_limit.tolist()}, seed {spec.seed}\n\n')
-    (out / 'table.md').write_text(head + table_markdown(table))
+    (out / 'table.md').write_text(head + text)
     _figure(out / 'figure.png', sc, spec, results, table)
     return summary
 
@@ -453,6 +609,9 @@ def main(argv=None) -> int:
     driver.add_limit_argument(ap)
     driver.add_noise_argument(ap)
     ap.add_argument('--reference', default='scenario', choices=REFERENCES)
+    ap.add_argument('--learning', type=int, default=LEARNING_REFS,
+                    help='--reference suite: references in the learning table (default '
+                         f'{LEARNING_REFS}; 0: none)')
     ap.add_argument('--engine', default='local', choices=ENGINES,
                     help='local (default, in this process) or dask (one task per chunk)')
     ap.add_argument('--address', default=None,
@@ -475,7 +634,7 @@ def main(argv=None) -> int:
         a.limit = driver.default_limit(a.limit, a.scenario)
         spec = StudySpec(a.scenario, a.runs, a.seed, a.chunk, a.duration, a.limit,
                          tuple(a.noise), a.reference,
-                         bool(a.compiled or a.compiled_engine))
+                         bool(a.compiled or a.compiled_engine), a.learning)
         sc = study_scenario(spec)
     except (ScenarioError, ValueError) as exc:
         print(f'study: {exc}', file=sys.stderr)
@@ -500,7 +659,7 @@ def main(argv=None) -> int:
     meta = {'wall_time': wall, 'chunks_computed': res['computed'],
             'robot_steps_per_second': steps / wall if res['computed'] else None,
             'command': driver.command_line('study', argv)}
-    write_outputs(a.out, spec, res['results'], meta)
+    write_outputs(a.out, spec, res['results'], meta, res['learning'])
     print((a.out / 'table.md').read_text())
     print(f'study: wrote {a.out}/table.md, summary.json, runs.csv, figure.png '
           f'({res["computed"]} chunk(s) computed, {wall:.0f} s wall)', file=sys.stderr)
