@@ -2,8 +2,9 @@
 # (issue 18). The NN is the structured lattice of docs/derivations.md (D4): normalised Gaussians
 # on a 3 x 11 x 11 lattice over the box, each times the factors [1, dalpha, dx alpha^T, dx,
 # tanh(dq)] that the task-space dynamics M_x dalpha + C_x alpha + G_x + F_x are linear in, so
-# what is learned at a position holds for any speed and direction there. Gamma and the factor
-# limit were chosen on the seed-0 draws of ibnlf_ros/offline/references.py (not reported);
+# what is learned at a position holds for any speed and direction there. Gamma, the factor
+# limit and v_s were chosen on the seed-0 draws of ibnlf_ros/offline/references.py (the
+# learning table reports other seeds) and on the paper's start (docs/scenarios.md);
 # kz, kw, the plant and the reference are the paper's, as in tuned.yaml.
 # The compiled engine has the RBF only: `simulate general` runs numpy.
 /**:
@@ -28,7 +29,7 @@ ibnlf_controller:
       lattice_low: [-0.25, -1.3, -1.3]  # the box (36)
       lattice_high: [0.25, 1.3, 1.3]
       lattice_width: 1.0                # Gaussian std = one lattice spacing
-      velocity_scale: 1.0               # v_s [m/s]
+      velocity_scale: 3.0               # v_s [m/s]: the paper's circle (|dx| = pi) keeps |dx alpha^T| / v_s^2 ~ 1.1 < factor_limit
       acceleration_scale: 10.0          # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
       factor_limit: 3.0                 # clip factors: bounded S in the start transient

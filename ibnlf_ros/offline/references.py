@@ -100,8 +100,12 @@ def _acceptable(spec: dict, duration: float) -> bool:
         check_inside(ref, INSIDE * KC, 0.0, duration)
     except ValueError:
         return False
-    x, _, _ = ref.sample(np.arange(0.0, duration + 1e-9, 1e-3))
-    return bool(np.min(np.hypot(x[:, 1], x[:, 2])) >= R_MIN)
+    grid = np.arange(0.0, duration + 1e-9, 1e-3)
+    for k in range(0, grid.size, 200):       # in 0.2 s pieces: most rejections come early
+        x, _, _ = ref.sample(grid[k:k + 200])
+        if np.min(np.hypot(x[:, 1], x[:, 2])) < R_MIN:
+            return False
+    return True
 
 
 def suite(seed: int = 0, per_kind: int = 2, kinds=KINDS, duration: float = 20.0) -> list:

@@ -336,8 +336,9 @@ def learning_rows(learning: dict) -> list:
 def learning_markdown(spec: StudySpec, rows: list, duration: float) -> str:
     held = ('' if spec.seed != 0 else ' Seed 0 draws the references the `general` preset was '
             'tuned on: use another seed for held-out references.')
-    lines = [f'## learning: late RMS ‖z‖ (the last 4 s of {duration:g} s), {spec.learning} '
-             f'references of seed {spec.seed}, start on the reference, effort limits '
+    lines = [f'## learning: late RMS ‖z‖ (the last {min(4.0, duration):g} s of {duration:g} s), '
+             f'{spec.learning} references of seed {spec.seed}, start on the reference, effort '
+             f'limits '
              f'{LEARNING_LIMIT:g}, no noise or disturbance; off = the same law with the '
              f"paper's leaky NN, ctc = computed torque with the true model.{held}", '',
              '| law | reference | learning on [m] | learning off [m] | off / on | ctc [m] | '
@@ -528,7 +529,8 @@ def write_outputs(out: Path, spec: StudySpec, results: dict, meta: dict,
     text = table_markdown(table)
     if learning is not None:
         rows = learning_rows(learning)
-        summary['learning'] = {'effort_limit': LEARNING_LIMIT, 'window': 4.0, 'rows': rows,
+        summary['learning'] = {'effort_limit': LEARNING_LIMIT, 'window': min(4.0, sc.duration),
+                               'rows': rows,
                                'references': dict(learning['references'])}
         text += '\n' + learning_markdown(spec, rows, sc.duration)
     if spec.reference == 'suite':

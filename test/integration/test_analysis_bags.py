@@ -415,3 +415,76 @@ def test_window_check_names_the_value():
     with pytest.raises(an.BagInputError, match='got -2'):
         an.check_window(-2)
     assert an.check_window('2.5') == 2.5 and math.isfinite(an.check_window(1))
+
+
+# -- how learning went -------------------------------------------------------------------------
+
+def _learning_bag(path, n=12001, dt_ns=1_000_000):
+    """12 s at 1 kHz: |z| = 0.1, 0.01, 0.001 m in the windows [0, 4), [4, 8), [8, 12] (along
+    a direction that turns), and |W_i| ramping as i t."""
+    stamps = np.arange(n, dtype=np.int64) * dt_ns
+    t = stamps * 1e-9
+    level = np.where(t < 4.0, 0.1, np.where(t < 8.0, 0.01, 0.001))
+    x_ref = np.stack([0.2 + 0 * t, -np.cos(np.pi * t), np.sin(np.pi * t)], axis=1)
+    u = np.stack([0.6 * np.cos(t), 0.8 * np.cos(t), np.sin(t)], axis=1)     # |u| = 1
+    x = x_ref + level[:, None] * u
+    wn = np.outer(t, [1.0, 2.0, 3.0])
+    tau = np.ones((n, 3))
+    write_bag(path, stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)])
+    return t, x, x_ref, wn
+
+
+def test_learning_windows_give_the_late_rms_over_time_and_the_weight_norms(tmp_path):
+    t, x, x_ref, wn = _learning_bag(tmp_path / 'b')
+    r = run_cli(tmp_path / 'b', '--out', tmp_path / 'o')
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / 'o' / 'metrics.json').read_text())
+    lg = m['learning']
+    assert lg['window'] == 4.0
+    assert np.allclose(lg['rms_z'], [0.1, 0.01, 0.001], rtol=1e-9, atol=0)
+    # the last window is the late window of the metrics
+    assert lg['rms_z'][-1] == pytest.approx(m['rms_z_total'], rel=1e-12)
+    assert np.allclose(lg['t_end'], [3.999, 7.999, 12.0], atol=1e-9)
+    assert np.allclose(lg['weight_norms'], [wn[3999], wn[7999], wn[12000]], rtol=1e-12)
+    assert 'learning b: RMS |z| of each 4 s window, from the start [m]: 0.1, 0.01, 0.001 ' \
+           '(first / last 100x); final |W_i| 12, 24, 36' in r.stdout
+    assert (tmp_path / 'o' / 'learning.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert 'learning.png' in r.stdout
+
+
+def test_the_learning_curve_is_the_rms_over_the_window_before_each_time(tmp_path):
+    """The curve against a direct computation from the arrays, at every bin end."""
+    t, x, x_ref, wn = _learning_bag(tmp_path / 'b')
+    (_, s), = an._read(tmp_path / 'b', 2.0).items('b', '')
+    c = s['learning']
+    assert c['bin'] == 2.0 / 16 and c['t'].size == 12 * 8 + 1
+    zz = np.sum((x - x_ref) ** 2, axis=1)
+    k = np.floor(t / c['bin'] + 1e-9).astype(int)          # the bin of each sample
+    for j, (te, v) in enumerate(zip(c['t'], c['rms_z'])):
+        inside = (k <= j) & (k > j - 16)
+        assert te == t[inside][-1]
+        assert v == pytest.approx(np.sqrt(np.mean(zz[inside])), rel=1e-12)
+    assert np.array_equal(c['weight_norms'][-1], wn[-1])
+
+
+def test_a_long_run_merges_learning_bins_and_keeps_the_windows(tmp_path, monkeypatch):
+    _learning_bag(tmp_path / 'b')
+    ref = an._read(tmp_path / 'b', 4.0).items('b', '')[0][0]['learning']
+    from ibnlf_ros.analysis import streaming
+    monkeypatch.setattr(streaming.LearningCurve, 'MAX_BINS', 20)       # 12 s: 48 bins
+    got = an._read(tmp_path / 'b', 4.0).items('b', '')[0][0]['learning']
+    assert got['bin'] == 1.0                         # 0.25 s bins merged twice
+    assert np.allclose(got['rms_z'], ref['rms_z'], rtol=1e-12) and \
+        got['t_end'] == ref['t_end'] and got['weight_norms'] == ref['weight_norms']
+
+
+def test_old_synthetic_bags_and_several_runs_still_analyse_with_the_learning_figure(tmp_path):
+    stamps, x, x_ref, tau, wn = series(3000)
+    write_bag(tmp_path / 'a', stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)])
+    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, params_topic='/unrelated')
+    res = an.analyze([tmp_path / 'a', tmp_path / 'b'], tmp_path / 'o')
+    assert len(res['items']) == 2
+    for m in res['items']:
+        assert len(m['learning']['rms_z']) == 1            # 3 s: one (short) window
+        assert m['learning']['rms_z'][0] == pytest.approx(m['rms_z_total'], rel=1e-12)
+    assert (tmp_path / 'o' / 'learning.png').stat().st_size > 20_000
