@@ -29,7 +29,7 @@ ibnlf_controller:
       lattice_low: [-0.25, -1.3, -1.3]  # the box (36)
       lattice_high: [0.25, 1.3, 1.3]
       lattice_width: 1.0                # Gaussian std = one lattice spacing
-      velocity_scale: 3.0               # v_s [m/s]: the paper's circle (|dx| = pi) keeps |dx alpha^T| / v_s^2 ~ 1.1 < factor_limit
+      velocity_scale: 3.0               # v_s [m/s]: pi^2 / v_s^2 = 1.1 on (35), below the limit
       acceleration_scale: 10.0          # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
       factor_limit: 3.0                 # clip factors: bounded S in the start transient
