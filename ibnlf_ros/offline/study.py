@@ -291,6 +291,7 @@ def run_learning(spec: StudySpec, laws, out: Path, stream=None) -> dict | None:
     refs = _suite(spec, sc.duration)[:spec.learning]
     specs = [r for _, r in refs]
     out = Path(out)
+    (out / 'chunks').mkdir(parents=True, exist_ok=True)
     done, computed = {}, 0
     for label, law, kind in cols:
         path = out / 'chunks' / f'learning-{label}.npz'

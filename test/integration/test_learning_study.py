@@ -28,6 +28,7 @@ def learned(tmp_path_factory):
     return out, res, summary
 
 
+@pytest.mark.slow
 def test_every_suite_reference_passes_the_exact_box_check_and_keeps_off_the_axis():
     sc = study_scenario(StudySpec('tuned', runs=4, duration=20.0, reference='suite'))
     kc = sc.controller_params.kc
@@ -51,6 +52,7 @@ def test_suite_references_are_seeded_and_do_not_depend_on_the_run_count():
     assert references.for_runs(6, 8, 2.0) != a
 
 
+@pytest.mark.slow
 def test_each_run_of_the_study_tracks_its_own_suite_reference(learned):
     _, res, summary = learned
     refs = study.run_references(SPEC)
@@ -60,6 +62,7 @@ def test_each_run_of_the_study_tracks_its_own_suite_reference(learned):
     assert np.allclose(res['results']['iblf']['track_x_ref'], xd, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_the_learning_table_has_a_row_per_law_and_reference_with_off_and_ctc(learned):
     out, res, summary = learned
     rows = summary['learning']['rows']
@@ -83,6 +86,7 @@ def test_the_learning_table_has_a_row_per_law_and_reference_with_off_and_ctc(lea
     assert json.loads((out / 'summary.json').read_text())['learning']['rows'] == rows
 
 
+@pytest.mark.slow
 def test_a_learning_cell_is_the_reference_run_on_its_own(learned):
     """The batch runs one robot per reference: each cell equals that reference alone, with
     learning off and under computed torque, in the table's conditions (limits 1000, start on
@@ -99,6 +103,7 @@ def test_a_learning_cell_is_the_reference_run_on_its_own(learned):
     assert ctc['late_rms'][0] == pytest.approx(cols['ctc']['late_rms'][1], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_the_learning_table_is_reproducible_from_the_seed_and_cached(tmp_path, learned):
     out, res, _ = learned
     again = run_learning(SPEC, ['iblf'], tmp_path)
