@@ -30,9 +30,10 @@ def learned(tmp_path_factory):
 
 @pytest.mark.slow
 def test_every_suite_reference_passes_the_exact_box_check_and_keeps_off_the_axis():
-    sc = study_scenario(StudySpec('tuned', runs=4, duration=20.0, reference='suite'))
+    spec = StudySpec('tuned', runs=4, duration=20.0, reference='suite', learning=4)
+    sc = study_scenario(spec)                       # checks each reference as it draws it
     kc = sc.controller_params.kc
-    refs = references.for_runs(0, 4, 20.0)          # the first of each kind (seed 0)
+    refs = study.run_references(spec)               # the first of each kind (seed 0)
     assert [n.split('-')[0] for n, _ in refs] == list(references.KINDS)
     for name, r in refs:
         ref = make_reference(dict(sc.reference, **r))
