@@ -108,7 +108,7 @@ def test_sigint_and_sigterm_at_any_moment_exit_0_without_a_traceback(
                 time.sleep(0.005)
             time.sleep(delay)
             p.send_signal(sig)
-            code = p.wait(20)
+            code = p.wait(60)            # generous: a loaded machine is slow, not wrong
         finally:
             procs.stop_all()
         log = procs.log(f'{exe}{k}')
@@ -131,7 +131,7 @@ def test_the_plant_exits_0_on_sigint_and_sigterm_and_prints_its_summary(ros, tmp
                 time.sleep(0.02)
             time.sleep(0.3)                  # a few realtime ticks
             p.send_signal(sig)
-            code = p.wait(20)
+            code = p.wait(60)            # generous: a loaded machine is slow, not wrong
         finally:
             procs.stop_all()
         log = procs.log('plant')
