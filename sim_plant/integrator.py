@@ -21,15 +21,25 @@ def rk4_hold(dyn, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, dt: float,
     """Integrate from t to t + dt with tau held, using ``substeps`` classic RK4 steps."""
     if isinstance(dyn, RRPDynamics) and np.size(q) == 3 and np.size(dyn.m3) == 1:
         return _rk4_one_arm(dyn, q, dq, tau, dt, substeps)
-    h = dt / substeps
+    if hasattr(dyn, 'row_acceleration') and np.ndim(q) == 2 and np.shape(q)[0] == 1:
+        # one arm of a URDF batch: the same steps on its row (element by element the same
+        # arithmetic), without the batch bookkeeping in each of the 4 * substeps calls
+        q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
+        tau = np.broadcast_to(np.asarray(tau, dtype=float), q.shape)[0]
+        q1, dq1 = _rk4(dyn.row_acceleration(0), q[0], dq[0], tau, dt / substeps, substeps)
+        return q1[None], dq1[None]
+    return _rk4(dyn.acceleration, q, dq, tau, dt / substeps, substeps)
+
+
+def _rk4(acceleration, q, dq, tau, h, substeps):
     for _ in range(substeps):
-        k1q, k1v = dq, dyn.acceleration(q, dq, tau)
+        k1q, k1v = dq, acceleration(q, dq, tau)
         q2, v2 = q + 0.5 * h * k1q, dq + 0.5 * h * k1v
-        k2q, k2v = v2, dyn.acceleration(q2, v2, tau)
+        k2q, k2v = v2, acceleration(q2, v2, tau)
         q3, v3 = q + 0.5 * h * k2q, dq + 0.5 * h * k2v
-        k3q, k3v = v3, dyn.acceleration(q3, v3, tau)
+        k3q, k3v = v3, acceleration(q3, v3, tau)
         q4, v4 = q + h * k3q, dq + h * k3v
-        k4q, k4v = v4, dyn.acceleration(q4, v4, tau)
+        k4q, k4v = v4, acceleration(q4, v4, tau)
         q = q + (h / 6.0) * (k1q + 2.0 * k2q + 2.0 * k3q + k4q)
         dq = dq + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
     return q, dq

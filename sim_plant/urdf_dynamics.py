@@ -109,7 +109,9 @@ class UrdfDynamics:
             raise ParameterError(f'this model has {len(self._runs)} runs, one payload each: q '
                                  f'must have shape ({len(self._runs)}, {self.n}), got '
                                  f'{a0.shape}')
-        out = np.stack([fn(*self._model_of(i), *row) for i, row in enumerate(zip(*flat))])
+        out = np.empty((flat[0].shape[0],) + shape_out)
+        for i, row in enumerate(zip(*flat)):
+            out[i] = np.reshape(fn(*self._model_of(i), *row), shape_out)
         return out.reshape(a0.shape[:-1] + shape_out)
 
     def friction(self, dq):
@@ -122,12 +124,23 @@ class UrdfDynamics:
         a = self._pin.aba(model, data, qm, vm, self._tm)
         return np.array(a)[self._iv]
 
+    def row_acceleration(self, i: int = 0):
+        """qdd(q, dq, tau) of batch row i on (n,) arrays: ``acceleration`` of that row, the
+        same arithmetic without the batch's per-call bookkeeping (``integrator.rk4_hold``
+        steps a one-arm batch with it)."""
+        model, data = self._model_of(i)
+        return lambda q, dq, tau: self._acc_one(model, data, q, dq, tau)
+
     def acceleration(self, q, dq, tau):
         """qdd by ABA: M qdd = tau - C qd - G - F."""
         q = np.asarray(q, dtype=float)
         if q.ndim == 1 and self._runs is None:
             return self._acc_one(self.model, self.data, q, np.asarray(dq, dtype=float),
                                  np.asarray(tau, dtype=float))
+        dq = np.asarray(dq, dtype=float)
+        tau = np.asarray(tau, dtype=float)
+        if q.shape == dq.shape == tau.shape:          # the plant's case: no broadcast to do
+            return self._each(self._acc_one, q, dq, tau, shape_out=(self.n,))
         shape = np.broadcast_shapes(q.shape, np.shape(dq), np.shape(tau))
         return self._each(self._acc_one, np.broadcast_to(q, shape), np.broadcast_to(dq, shape),
                           np.broadcast_to(tau, shape), shape_out=(self.n,))
