@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from ibnlf_ros.core.metrics import METRIC_KEYS
+from ibnlf_ros.offline.engine.batch import simulate_batch_fast
 from ibnlf_ros.offline.montecarlo import run_montecarlo
 from ibnlf_ros.offline.safety import with_limits
-from ibnlf_ros.offline.simulate import metrics_of, simulate, simulate_batch
+from ibnlf_ros.offline.simulate import metrics_of, simulate
 from ibnlf_ros.scenario import load_scenario
 
 
@@ -122,24 +123,28 @@ def test_paper_metrics_are_those_of_the_law_without_limits(paper, paper_run):
 
 
 def test_25N_on_the_prismatic_joint_within_limits_of_100_keeps_the_box():
+    """On the C engine (held to the numpy path under limits, noise and disturbances by
+    test_c_engine.py): a claim about the law, not about one of its two implementations."""
     # before: 9 samples outside (max |x3|/kc3 = 1.001); inside the feasibility condition
     sc = load_scenario('limits-25N')
-    m = metrics_of(sc, simulate(sc))
+    m = metrics_of(sc, simulate(sc, engine='c'))
     assert m['violations'] == 0, m['max_abs_x_over_kc']
     assert max(m['max_abs_x_over_kc']) < 0.99
     assert max(m['peak_tau']) <= 100.0
 
 
 def test_90N_outside_the_condition_still_keeps_the_box():
+    """On the C engine, as the 25 N run."""
     # before: runaway to max |x|/kc = [13.6, 3.4, 26.2]; 90 + 9.8 N > 0.8 * 100 N, so not
     # promised, but within the static limit: the brakes now hold it, reporting a shortfall
     sc = load_scenario('limits-90N')
-    m = metrics_of(sc, simulate(dataclasses.replace(sc, duration=4.0)))
+    m = metrics_of(sc, simulate(dataclasses.replace(sc, duration=4.0), engine='c'))
     assert m['violations'] == 0, m['max_abs_x_over_kc']
     assert max(m['peak_shortfall']) > 0.0 and max(m['peak_tau']) <= 100.0
 
 
 def test_110N_beyond_the_limit_leaves_the_box_is_reported_with_exit_4_and_pushed_back(tmp_path):
+    """The command (on its default engine, C), then the push back on the C engine."""
     # 110 N outward on the prismatic joint against a limit of 100: no law can hold it
     res = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', 'limits-110N',
                           '--out', str(tmp_path), '--duration', '3'], capture_output=True,
@@ -150,17 +155,22 @@ def test_110N_beyond_the_limit_leaves_the_box_is_reported_with_exit_4_and_pushed
     m = json.loads((tmp_path / 'metrics.json').read_text())
     assert m['violations'] > 0 and max(m['peak_shortfall']) > 0.0
     # outside, the push back gives the prismatic joint its whole limit, inwards, every sample
-    log = simulate_batch(dataclasses.replace(load_scenario('limits-110N'), duration=2.0))
+    log = simulate_batch_fast(dataclasses.replace(load_scenario('limits-110N'), duration=2.0),
+                              engine='c')
     out = log['violation'][:, 0]
     assert out.any()
     assert np.all(log['tau'][out, 0, 2] == -100.0), np.unique(log['tau'][out, 0, 2])
 
 
 def test_weights_freeze_while_saturated_and_the_run_recovers_after(tuned):
+    """On the C engine: the disturbance as the studies' step (d while 1 <= t < 4, what
+    ``draws.step_disturbance`` gives the numpy path; test_c_engine.py holds the two to 1e-9,
+    saturation flags sample by sample)."""
     # 95 N outward on the prismatic joint for 3 s: tracking saturated most of that time
     sc = with_limits(tuned, 100.0, (0.0, 0.0), 12.0)
     d = np.array([[0.0, 0.0, 95.0]])
-    log = simulate_batch(sc, disturbance=lambda t: d * (1.0 <= t < 4.0))
+    log = simulate_batch_fast(sc, step_disturbance=(d, np.array([1.0]), np.array([4.0])),
+                              engine='c')
     t, sat = log['t'], log['saturated'][:, 0]
     wn = log['weight_norms'][:, 0]
     on = (t >= 1.0) & (t < 4.0)
