@@ -55,7 +55,9 @@ def test_the_draws_stay_inside_the_feasible_set(tuned100):
 
 
 def test_a_seeded_monte_carlo_inside_the_feasible_set_never_leaves_the_box(tuned100):
-    draws, res = run_study(tuned100, 16, seed=11, batch=16)
+    """On the C engine (held to the numpy path on these draws, noise and disturbances by
+    test_c_engine.py): the promise is the law's, on either implementation."""
+    draws, res = run_study(tuned100, 16, seed=11, batch=16, compiled=True)
     assert np.all(res['violations'] == 0), (res['violations'], res['max_abs_x_over_kc'].max())
     assert np.max(res['max_abs_x_over_kc']) < 1.0
     assert np.all(res['peak_tau'] <= 100.0)
@@ -100,14 +102,16 @@ HEAVY_DRAWS = {
 
 
 def test_loads_near_every_bound_from_t0_keep_the_box(tuned):
-    from ibnlf_ros.offline.simulate import simulate_batch
+    """On the C engine, d acting from t = 0 on (a step that never ends)."""
+    from ibnlf_ros.offline.engine.batch import simulate_batch_fast
     sc = with_limits(tuned, 100.0, (1e-4, 1e-3), 3.0, seed=1)
     load = np.abs(HEAVY_DRAWS['d']) + gravity_bound(sc, HEAVY_DRAWS['payload'])
     assert np.all(load <= FEASIBLE_FRACTION * 100.0)             # inside the promise
     assert np.all(load.max(axis=1) >= 0.7 * 100.0)               # and near its edge
     d = HEAVY_DRAWS['d']
-    log = simulate_batch(sc, HEAVY_DRAWS['q0'], np.zeros((4, 3)), HEAVY_DRAWS['payload'],
-                         record=False, disturbance=lambda t: d)
+    log = simulate_batch_fast(sc, HEAVY_DRAWS['q0'], np.zeros((4, 3)), HEAVY_DRAWS['payload'],
+                              record=False, step_disturbance=(d, np.zeros(4), np.full(4, np.inf)),
+                              engine='c')
     s = log['summary']
     assert np.all(s['violations'] == 0), s['max_abs_x_over_kc']
     assert np.all(s['peak_tau'] <= 100.0)
