@@ -73,6 +73,10 @@ class UrdfDynamics:
         self.eps = float(friction_epsilon)
         eff = np.asarray(model.effortLimit, dtype=float)[self._iv]
         self.effort_limit = eff if np.all(np.isfinite(eff) & (eff > 0.0)) else None
+        # the driven joints are the model's whole q and v, in order: no copy in and out
+        self._direct = (model.nq == model.nv == self.n
+                        and np.array_equal(self._iq, np.arange(self.n))
+                        and np.array_equal(self._iv, np.arange(self.n)))
         self._qm = pin.neutral(model)
         self._vm = np.zeros(model.nv)
         self._tm = np.zeros(model.nv)
@@ -119,6 +123,9 @@ class UrdfDynamics:
         return self.fv * dq + self.fc * np.tanh(dq / self.eps)
 
     def _acc_one(self, model, data, q, dq, tau):
+        if self._direct:                # the same values into the same ABA, fewer copies
+            tm = tau - (self.fv * dq + self.fc * np.tanh(dq / self.eps))
+            return np.array(self._pin.aba(model, data, q, dq, tm))
         qm, vm = self._set(q, dq)
         self._tm[self._iv] = tau - (self.fv * dq + self.fc * np.tanh(dq / self.eps))
         a = self._pin.aba(model, data, qm, vm, self._tm)
