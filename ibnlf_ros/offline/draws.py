@@ -136,15 +136,21 @@ def is_rrp(sc: Scenario) -> bool:
 
 
 _GRAVITY: dict = {}
+_GRAVITY_KEPT = 8           # cached sample sets (a study's scenario, its sweep's, ...)
+# what the samples and G do not depend on: a study and its sweep differ only in these
+_NOT_GRAVITY = ('noise_position_std', 'noise_velocity_std', 'noise_seed', 'disturbance',
+                'disturbance_start')
 
 
 def gravity_samples(sc: Scenario, samples: int = GRAVITY_SAMPLES, seed: int = 20260113):
     """(q (S, n), G0 (S, n), G1 (S, n)) of a URDF plant: S configurations uniform within the
     joint limits with the tip inside the box, gravity G0 without payload and G1 per kg of
-    payload at the tip (G = G0 + m G1). Cached per plant, box and sample count."""
+    payload at the tip (G = G0 + m G1). Cached per controller, plant (its noise and
+    disturbance aside), box and sample count."""
     p = sc.controller_params
-    key = json.dumps([sc.plant, p.kc.tolist(), p.box_center.tolist(), samples, seed],
-                     sort_keys=True, default=str)
+    plant = {k: v for k, v in sc.plant.items() if k not in _NOT_GRAVITY}
+    key = json.dumps([sc.controller, plant, p.kc.tolist(), p.box_center.tolist(), samples,
+                      seed], sort_keys=True, default=str)
     if key in _GRAVITY:
         return _GRAVITY[key]
     kin = sc.kinematics
@@ -168,7 +174,8 @@ def gravity_samples(sc: Scenario, samples: int = GRAVITY_SAMPLES, seed: int = 20
     cfg = PlantConfig(sc.plant)
     G0 = cfg.make_dynamics(0.0).gravity(q)
     G1 = cfg.make_dynamics(1.0).gravity(q) - G0
-    _GRAVITY.clear()
+    while len(_GRAVITY) >= _GRAVITY_KEPT:
+        del _GRAVITY[next(iter(_GRAVITY))]          # the oldest
     _GRAVITY[key] = (q, G0, G1)
     return _GRAVITY[key]
 
