@@ -5,6 +5,7 @@ recovery reported, and every bad input refused with one line and status 2."""
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -147,15 +148,22 @@ def assert_same_metrics(got, ref, tol=1e-12):
 
 # -- streaming equals the full computation ---------------------------------------------------
 
+@pytest.fixture(scope='module')
+def streaming_bag(tmp_path_factory):
+    """One 6000-sample bag (and its arrays) that every window's test reads, none writes."""
+    path = tmp_path_factory.mktemp('streaming') / 'b'
+    arrays = series(6000)
+    write_bag(path, *arrays, in_effect=[(arrays[0][0], GAINS, 0)])
+    return path, arrays
+
+
 @pytest.mark.parametrize('window', [0.5, 4.0, 100.0])
 def test_streaming_metrics_equal_compute_metrics_on_the_full_arrays(tmp_path, monkeypatch,
-                                                                    window):
+                                                                    window, streaming_bag):
     monkeypatch.setattr(an, 'BATCH', 997)       # many batches, odd sizes, in a short bag
     monkeypatch.setattr(an, 'LAG_ROWS', 313)
-    stamps, x, x_ref, tau, wn = series(6000)
-    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn,
-              in_effect=[(stamps[0], GAINS, 0)])
-    res = an.analyze([tmp_path / 'b'], tmp_path / 'out', window=window)
+    bag, (stamps, x, x_ref, tau, wn) = streaming_bag
+    res = an.analyze([bag], tmp_path / 'out', window=window)
     assert len(res['items']) == 1
     t = (stamps - stamps[0]) * 1e-9
     ref = metrics_of(t, x, x_ref, tau, wn, GAINS['kc'], window)
@@ -308,10 +316,19 @@ def test_a_truncated_bag_is_analysed_and_the_recovery_reported(tmp_path):
 
 # -- bad input ---------------------------------------------------------------------------------
 
-def _good(tmp_path):
+@pytest.fixture(scope='module')
+def good_template(tmp_path_factory):
+    """A good 3000-sample bag, written once; each test damages its own copy (``good``)."""
+    root = tmp_path_factory.mktemp('template')
     stamps, x, x_ref, tau, wn = series(3000)
-    write_bag(tmp_path / 'good', stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)])
-    return tmp_path / 'good'
+    write_bag(root / 'good', stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)])
+    return root / 'good'
+
+
+@pytest.fixture
+def good(tmp_path, good_template):
+    """tmp_path/good: a copy of the good bag, this test's to break."""
+    return Path(shutil.copytree(good_template, tmp_path / 'good'))
 
 
 def _flip(path, where):
@@ -336,8 +353,8 @@ def _flip(path, where):
 
 
 @pytest.mark.parametrize('where', [0.3, 0.5, 0.7, 'summary'])
-def test_a_corrupted_bag_is_refused_in_one_line(tmp_path, where):
-    bag = _good(tmp_path)
+def test_a_corrupted_bag_is_refused_in_one_line(tmp_path, where, good):
+    bag = good
     _flip(bag / 'good_0.mcap', where)
     r = run_cli(bag, '--out', tmp_path / 'o')
     assert r.returncode == 2, r.stdout + r.stderr
@@ -346,10 +363,10 @@ def test_a_corrupted_bag_is_refused_in_one_line(tmp_path, where):
     assert str(bag) in lines[0] and 'corrupted' in lines[0]
 
 
-def test_flipped_bytes_in_a_message_index_never_give_wrong_metrics(tmp_path):
+def test_flipped_bytes_in_a_message_index_never_give_wrong_metrics(tmp_path, good):
     """The message indexes carry no CRC; the readers only count with them. Either the bag is
     refused in one line, or its metrics are those of the intact bag."""
-    bag = _good(tmp_path)
+    bag = good
     ok = run_cli(bag, '--out', tmp_path / 'ok')
     _flip(bag / 'good_0.mcap', 'index')
     r = run_cli(bag, '--out', tmp_path / 'o')
@@ -366,8 +383,8 @@ def _meta(bag):
     return yaml.safe_load((bag / 'metadata.yaml').read_text())
 
 
-def test_metadata_listing_no_files_is_refused(tmp_path):
-    bag = _good(tmp_path)
+def test_metadata_listing_no_files_is_refused(tmp_path, good):
+    bag = good
     m = _meta(bag)
     m['rosbag2_bagfile_information']['relative_file_paths'] = []
     m['rosbag2_bagfile_information']['files'] = []
@@ -377,8 +394,8 @@ def test_metadata_listing_no_files_is_refused(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_a_missing_listed_file_is_called_missing(tmp_path):
-    bag = _good(tmp_path)
+def test_a_missing_listed_file_is_called_missing(tmp_path, good):
+    bag = good
     (bag / 'good_0.mcap').rename(tmp_path / 'elsewhere.mcap')
     (tmp_path / 'elsewhere.mcap').rename(bag / 'other.mcap')
     r = run_cli(bag, '--out', tmp_path / 'o')
@@ -386,8 +403,8 @@ def test_a_missing_listed_file_is_called_missing(tmp_path):
     assert 'MCAP' not in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_a_bag_without_metadata_yaml_is_read_from_its_mcap(tmp_path):
-    bag = _good(tmp_path)
+def test_a_bag_without_metadata_yaml_is_read_from_its_mcap(tmp_path, good):
+    bag = good
     (bag / 'metadata.yaml').unlink()
     r = run_cli(bag, '--out', tmp_path / 'o')
     assert r.returncode == 0, r.stderr
@@ -395,15 +412,15 @@ def test_a_bag_without_metadata_yaml_is_read_from_its_mcap(tmp_path):
 
 
 @pytest.mark.parametrize('value', ['-1', 'nan', 'inf', '0', 'four'])
-def test_a_bad_window_is_refused(tmp_path, value):
-    bag = _good(tmp_path)
+def test_a_bad_window_is_refused(tmp_path, value, good):
+    bag = good
     r = run_cli(bag, '--out', tmp_path / 'o', f'--window={value}')
     assert r.returncode == 2, r.stderr
     assert '--window' in r.stderr and value in r.stderr and 'Traceback' not in r.stderr
 
 
-def test_out_pointing_at_an_existing_file_is_refused(tmp_path):
-    bag = _good(tmp_path)
+def test_out_pointing_at_an_existing_file_is_refused(tmp_path, good):
+    bag = good
     (tmp_path / 'file').write_text('keep me')
     r = run_cli(bag, '--out', tmp_path / 'file')
     assert r.returncode == 2 and 'existing file' in r.stderr, r.stderr
