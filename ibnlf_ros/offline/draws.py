@@ -140,17 +140,21 @@ _GRAVITY_KEPT = 8           # cached sample sets (a study's scenario, its sweep'
 # what the samples and G do not depend on: a study and its sweep differ only in these
 _NOT_GRAVITY = ('noise_position_std', 'noise_velocity_std', 'noise_seed', 'disturbance',
                 'disturbance_start')
+# what the samples do depend on besides the plant: the controller's kinematic model
+_KINEMATICS = ('robot', 'robot_description', 'robot_description_file', 'base_frame',
+               'tip_frame', 'joints')
 
 
 def gravity_samples(sc: Scenario, samples: int = GRAVITY_SAMPLES, seed: int = 20260113):
     """(q (S, n), G0 (S, n), G1 (S, n)) of a URDF plant: S configurations uniform within the
     joint limits with the tip inside the box, gravity G0 without payload and G1 per kg of
-    payload at the tip (G = G0 + m G1). Cached per controller, plant (its noise and
+    payload at the tip (G = G0 + m G1). Cached per controller model, plant (its noise and
     disturbance aside), box and sample count."""
     p = sc.controller_params
+    model = {k: sc.controller.get(k) for k in _KINEMATICS}
     plant = {k: v for k, v in sc.plant.items() if k not in _NOT_GRAVITY}
-    key = json.dumps([sc.controller, plant, p.kc.tolist(), p.box_center.tolist(), samples,
-                      seed], sort_keys=True, default=str)
+    key = json.dumps([model, plant, p.kc.tolist(), p.box_center.tolist(), samples, seed],
+                     sort_keys=True, default=str)
     if key in _GRAVITY:
         return _GRAVITY[key]
     kin = sc.kinematics
