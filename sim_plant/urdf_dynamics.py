@@ -115,7 +115,7 @@ class UrdfDynamics:
                                  f'{a0.shape}')
         out = np.empty((flat[0].shape[0],) + shape_out)
         for i, row in enumerate(zip(*flat)):
-            out[i] = np.reshape(fn(*self._model_of(i), *row), shape_out)
+            out[i] = fn(*self._model_of(i), *row)
         return out.reshape(a0.shape[:-1] + shape_out)
 
     def friction(self, dq):
@@ -179,8 +179,8 @@ class UrdfDynamics:
 
     def potential_energy(self, q):
         pin = self._pin
-        return self._each(lambda m, d, qi: np.array([pin.computePotentialEnergy(
-            m, d, self._set(qi)[0])]), q, shape_out=())
+        return self._each(lambda m, d, qi: pin.computePotentialEnergy(
+            m, d, self._set(qi)[0]), q, shape_out=())
 
     def energy(self, q, dq):
         M = self.inertia(q)
