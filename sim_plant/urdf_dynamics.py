@@ -73,6 +73,10 @@ class UrdfDynamics:
         self.eps = float(friction_epsilon)
         eff = np.asarray(model.effortLimit, dtype=float)[self._iv]
         self.effort_limit = eff if np.all(np.isfinite(eff) & (eff > 0.0)) else None
+        # the driven joints are the model's whole q and v, in order: no copy in and out
+        self._direct = (model.nq == model.nv == self.n
+                        and np.array_equal(self._iq, np.arange(self.n))
+                        and np.array_equal(self._iv, np.arange(self.n)))
         self._qm = pin.neutral(model)
         self._vm = np.zeros(model.nv)
         self._tm = np.zeros(model.nv)
@@ -109,7 +113,9 @@ class UrdfDynamics:
             raise ParameterError(f'this model has {len(self._runs)} runs, one payload each: q '
                                  f'must have shape ({len(self._runs)}, {self.n}), got '
                                  f'{a0.shape}')
-        out = np.stack([fn(*self._model_of(i), *row) for i, row in enumerate(zip(*flat))])
+        out = np.empty((flat[0].shape[0],) + shape_out)
+        for i, row in enumerate(zip(*flat)):
+            out[i] = fn(*self._model_of(i), *row)
         return out.reshape(a0.shape[:-1] + shape_out)
 
     def friction(self, dq):
@@ -117,10 +123,20 @@ class UrdfDynamics:
         return self.fv * dq + self.fc * np.tanh(dq / self.eps)
 
     def _acc_one(self, model, data, q, dq, tau):
+        if self._direct:                # the same values into the same ABA, fewer copies
+            tm = tau - (self.fv * dq + self.fc * np.tanh(dq / self.eps))
+            return np.array(self._pin.aba(model, data, q, dq, tm))
         qm, vm = self._set(q, dq)
         self._tm[self._iv] = tau - (self.fv * dq + self.fc * np.tanh(dq / self.eps))
         a = self._pin.aba(model, data, qm, vm, self._tm)
         return np.array(a)[self._iv]
+
+    def row_acceleration(self, i: int = 0):
+        """qdd(q, dq, tau) of batch row i on (n,) arrays: ``acceleration`` of that row, the
+        same arithmetic without the batch's per-call bookkeeping (``integrator.rk4_hold``
+        steps a one-arm batch with it)."""
+        model, data = self._model_of(i)
+        return lambda q, dq, tau: self._acc_one(model, data, q, dq, tau)
 
     def acceleration(self, q, dq, tau):
         """qdd by ABA: M qdd = tau - C qd - G - F."""
@@ -128,6 +144,10 @@ class UrdfDynamics:
         if q.ndim == 1 and self._runs is None:
             return self._acc_one(self.model, self.data, q, np.asarray(dq, dtype=float),
                                  np.asarray(tau, dtype=float))
+        dq = np.asarray(dq, dtype=float)
+        tau = np.asarray(tau, dtype=float)
+        if q.shape == dq.shape == tau.shape:          # the plant's case: no broadcast to do
+            return self._each(self._acc_one, q, dq, tau, shape_out=(self.n,))
         shape = np.broadcast_shapes(q.shape, np.shape(dq), np.shape(tau))
         return self._each(self._acc_one, np.broadcast_to(q, shape), np.broadcast_to(dq, shape),
                           np.broadcast_to(tau, shape), shape_out=(self.n,))
@@ -159,8 +179,8 @@ class UrdfDynamics:
 
     def potential_energy(self, q):
         pin = self._pin
-        return self._each(lambda m, d, qi: np.array([pin.computePotentialEnergy(
-            m, d, self._set(qi)[0])]), q, shape_out=())
+        return self._each(lambda m, d, qi: pin.computePotentialEnergy(
+            m, d, self._set(qi)[0]), q, shape_out=())
 
     def energy(self, q, dq):
         M = self.inertia(q)
