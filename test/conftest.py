@@ -1,6 +1,6 @@
 """Shared fixtures. DDS stays on loopback in every test (docs/ros-install.md).
 
-The rooms: ``test/unit`` (no ROS, mirrors the package; ``pytest test/unit`` in under a
+The rooms: ``test/unit`` (no ROS, mirrors the package; ``pytest test/unit`` in about a
 minute), ``test/integration`` (closed-loop runs, studies, whole bags and the offline
 commands; no ROS), ``test/ros`` (real rclpy nodes over DDS on localhost) and ``test/e2e``
 (whole runs through the installed nodes and commands). Every test of ``test/unit`` is marked
