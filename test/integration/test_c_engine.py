@@ -42,15 +42,19 @@ def test_paper_one_robot_matches_the_numpy_path(paper):
     assert np.array_equal(a['t'], b['t']) and np.array_equal(a['kc'], b['kc'])
 
 
-def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
-    """Grid layout (the factored product over distinct centres), 20 robots: two threads."""
-    sc = tuned.with_duration(0.3)
-    q0, payload, _ = sample_initial_states(sc, 20, seed=4)
+def batch_agrees(sc, seed: int, track: int) -> None:
+    """20 robots from seeded random starts: the engine's batch equals the numpy batch."""
+    q0, payload, _ = sample_initial_states(sc, 20, seed=seed)
     args = (sc, q0, np.zeros_like(q0), payload)
-    a = simulate_batch(*args, track=7)
-    b = simulate_batch_fast(*args, track=7, engine='c')
+    a = simulate_batch(*args, track=track)
+    b = simulate_batch_fast(*args, track=track, engine='c')
     agree(a, b)
     assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
+
+
+def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
+    """Grid layout (the factored product over distinct centres), 20 robots: two threads."""
+    batch_agrees(tuned.with_duration(0.3), seed=4, track=7)
 
 
 def test_under_limits_noise_and_disturbances_with_the_safety_filter_acting(tuned):
@@ -97,13 +101,7 @@ def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
 
 def test_general_batch_from_random_starts_matches_the_numpy_path(general):
     """20 robots (two threads) on the numpy path's batched basis (``direct``)."""
-    sc = general.with_duration(0.2)
-    q0, payload, _ = sample_initial_states(sc, 20, seed=5)
-    args = (sc, q0, np.zeros_like(q0), payload)
-    a = simulate_batch(*args, track=3)
-    b = simulate_batch_fast(*args, track=3, engine='c')
-    agree(a, b)
-    assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
+    batch_agrees(general.with_duration(0.2), seed=5, track=3)
 
 
 def test_general_under_limits_and_noise_matches_the_numpy_path(general):
