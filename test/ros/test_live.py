@@ -206,14 +206,20 @@ def test_the_samples_shown_are_the_bags_samples(run):
             assert data == recorded[t][0]             # the very bytes
 
 
-def test_bounds_and_scene_follow_the_sets_in_force(run):
-    bag = _bag(run['tmp'] / 'run')
-    sets = []
+def _in_effect(bag: dict, name: str) -> list:
+    """[(stamp [ns], value)] of parameter ``name`` in each recorded parameters_in_effect."""
+    out = []
     for _, data in bag[f'{CTRL}/parameters_in_effect']:
         ev = deserialize_message(data, ParameterEvent)
-        kc = next(list(p.value.double_array_value) for p in ev.changed_parameters
-                  if p.name == 'kc')
-        sets.append((ev.stamp.sec * 1_000_000_000 + ev.stamp.nanosec, kc))
+        value = next(list(p.value.double_array_value) for p in ev.changed_parameters
+                     if p.name == name)
+        out.append((ev.stamp.sec * 1_000_000_000 + ev.stamp.nanosec, value))
+    return out
+
+
+def test_bounds_and_scene_follow_the_sets_in_force(run):
+    bag = _bag(run['tmp'] / 'run')
+    sets = _in_effect(bag, 'kc')
     a = run['clients'][0]
     x = {}
     for _, data in bag[f'{CTRL}/task_position']:
@@ -272,13 +278,7 @@ def test_an_accepted_set_comes_into_force_live_and_in_the_bag(run):
     assert any(f'{t / 1e9:.6f}' in s['message'] for s in run['in_force_status'])
     # the bag holds the same set with the same stamp, and that stamp is a sample's
     bag = _bag(run['tmp'] / 'run')
-    stamps = []
-    for _, data in bag[f'{CTRL}/parameters_in_effect']:
-        ev = deserialize_message(data, ParameterEvent)
-        kz = next(list(p.value.double_array_value) for p in ev.changed_parameters
-                  if p.name == 'kz')
-        if kz == NEW_KZ:
-            stamps.append(ev.stamp.sec * 1_000_000_000 + ev.stamp.nanosec)
+    stamps = [stamp for stamp, kz in _in_effect(bag, 'kz') if kz == NEW_KZ]
     assert stamps == [t]
     samples = {_stamp(deserialize_message(d, Vector3Stamped))
                for _, d in bag[f'{CTRL}/task_force']}
