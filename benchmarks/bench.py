@@ -186,6 +186,90 @@ def bench_pingpong(quick: bool, domain: int) -> dict:
             'ratio_controller_to_pingpong': c['median_us'] / b['median_us']}
 
 
+def _round_trips_lossy(node, ex, n, timeout=0.25, give_up=20):
+    """(round-trip times, lost, pings sent): like _round_trips on /bench/ping -> /bench/pong,
+    but a reply that does not come within ``timeout`` s is counted as lost instead of ending
+    the run, and the loop goes on with the next ping; after ``give_up`` losses in a row the
+    run stops (the echo has stopped answering)."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    got = []
+    sub = node.create_subscription(Float64MultiArray, '/bench/pong', got.append, 10)
+    pub = node.create_publisher(JointState, '/bench/ping', 10)
+    end = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 or node.count_publishers('/bench/pong') < 1:
+        ex.spin_once(timeout_sec=0.05)
+        if time.monotonic() > end:
+            raise RuntimeError('no echo on /bench/ping -> /bench/pong')
+    time.sleep(0.5)
+    rtt, lost, row, sent = [], 0, 0, 0
+    for k in range(n + 50):
+        before = len(got)
+        t0 = time.perf_counter()
+        pub.publish(_joint_state(k))
+        sent += 1
+        while len(got) == before and time.perf_counter() - t0 < timeout:
+            ex.spin_once(timeout_sec=0.05)
+        if len(got) == before:
+            lost += 1
+            row += 1
+            if row >= give_up:
+                break
+            continue
+        row = 0
+        if k >= 50:
+            rtt.append(time.perf_counter() - t0)
+    node.destroy_subscription(sub)
+    node.destroy_publisher(pub)
+    return rtt, lost, sent
+
+
+def bench_executors(quick: bool, domain: int) -> dict:
+    """rclpy 7.1's experimental EventsExecutor beside the default SingleThreadedExecutor, as
+    the spinner of the bare echo (benchmarks/echo_node.py): round-trip times, replies lost
+    (none within 0.25 s; a run stops after 20 in a row), and whether the echo exits on
+    SIGTERM within 10 s (else it is killed). Alternating, two runs of each, in one run of
+    this command."""
+    n = 500 if quick else 3000
+    out: dict = {'runs': []}
+    for _rep in range(2):
+        for kind in ('single', 'events'):
+            e = Env(domain)
+            try:
+                p = e.start([sys.executable, str(ROOT / 'benchmarks' / 'echo_node.py'), kind],
+                            f'echo-{kind}')
+                with _test_node(domain) as (node, ex):
+                    rtt, lost, sent = _round_trips_lossy(node, ex, n)
+                t0 = time.monotonic()
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(10)
+                    exit_s, code = time.monotonic() - t0, p.returncode
+                except subprocess.TimeoutExpired:
+                    exit_s, code = None, None
+            finally:
+                e.stop_all()
+            run = {'executor': kind, 'round_trip': stats(rtt) if rtt else None,
+                   'answered': len(rtt), 'lost': lost, 'sent': sent,
+                   'sigterm_exit_s': exit_s, 'exit_code': code}
+            out['runs'].append(run)
+            progress(f'  {kind}: {len(rtt)} answered, {lost} lost of {sent}, SIGTERM exit '
+                     f'{exit_s}')
+    for kind in ('single', 'events'):
+        runs = [r for r in out['runs'] if r['executor'] == kind]
+        timed = [r['round_trip'] for r in runs if r['round_trip']]
+        out[kind] = {'median_us': float(np.median([t['median_us'] for t in timed]))
+                     if timed else None,
+                     'p99_us': float(np.median([t['p99_us'] for t in timed])) if timed else None,
+                     'answered': sum(r['answered'] for r in runs),
+                     'lost': sum(r['lost'] for r in runs),
+                     'sigterm_ignored': sum(r['sigterm_exit_s'] is None for r in runs)}
+    if out['events']['median_us'] and out['single']['median_us']:
+        out['ratio_events_to_single_median'] = (out['events']['median_us'] /
+                                                out['single']['median_us'])
+    return out
+
+
 def bench_blackout(quick: bool, domain: int) -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
@@ -1026,8 +1110,8 @@ def main(argv=None) -> int:
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
                     help='core offline fast general pingpong blackout lockstep realtime '
-                    'recorder play analysis memory live (core offline fast general start no ROS '
-                    'node)')
+                    'recorder play analysis memory live executors (core offline fast general '
+                    'start no ROS node; executors is not in the default set)')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
@@ -1067,6 +1151,10 @@ def main(argv=None) -> int:
         progress('realtime mode at 1 kHz')
         out['realtime'] = bench_realtime(a.quick, domain + 2)
         out['realtime_decimation_10'] = bench_realtime(a.quick, domain + 6, 10)
+
+    if 'executors' in want:
+        progress('executors: EventsExecutor beside SingleThreadedExecutor on the bare echo')
+        out['executors'] = bench_executors(a.quick, domain + 10)
 
     if 'recorder' in want:
         progress('recorder')
