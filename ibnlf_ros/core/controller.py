@@ -280,6 +280,7 @@ class IblfController:
         self._kw_list = params.kw.tolist()
         self._gamma_list = params.gamma.tolist()
         self._sigma_list = params.sigma.tolist()
+        self._sigma_p_list = params.sigma_p.tolist()
         self._delta_list = params.delta.tolist()
         self._center_list = params.box_center.tolist()
         self._brake = saturation.brake_parameters(params.effort_limit, params.safety_mass,
@@ -322,7 +323,12 @@ class IblfController:
         kc = p.kc
         c = self._center
         xdr = xd - c if self._centred else xd           # the reference seen from the centre
-        if (np.abs(xdr) >= kc).any():
+        if self.batch == 1:             # one robot: on floats (xdr is finite: _inputs)
+            xdrl = xdr[0].tolist()
+            outside = any(abs(a) >= k for a, k in zip(xdrl, self._kc_list))
+        else:
+            outside = (np.abs(xdr) >= kc).any()
+        if outside:
             box = (f'|x_i - c_i| < kc_i = {kc.tolist()}, c = {c.tolist()}' if self._centred
                    else f'|x_i| < kc_i = {kc.tolist()}')
             raise ReferenceError_(f'x_ref {xd.tolist()} leaves the constraint set {box}')
@@ -336,7 +342,11 @@ class IblfController:
             if self.batch == 1:         # one robot (active): the same on floats
                 hg = [h * g for g in self._gamma_list]
                 W0 = st.W[0]
-                W0 *= np.array([[1.0 - a * s] for a, s in zip(hg, self._sigma_list)])
+                leak = [1.0 - a * s for a, s in zip(hg, self._sigma_list)]
+                if leak[0] == leak[1] == leak[2]:       # the presets: one factor, no array
+                    W0 *= leak[0]
+                else:
+                    W0 *= np.array(leak)[:, None]
                 W0 -= np.multiply.outer([a * o for a, o in zip(hg, st.omega[0].tolist())],
                                         st.S[0])
                 st.p_hat[0] = [max(v + h * d, 0.0) for v, d in zip(            # (23), >= 0
@@ -360,8 +370,8 @@ class IblfController:
             any_violation = min(marg) <= 0.0
             xsl = ([0.0 if m <= 0.0 else a for a, m in zip(xrl, marg)] if any_violation
                    else xrl)                                          # keep the law finite
-            al, dal, phil = zip(*[iblf.axis_terms(*v, ops=iblf.SCALAR) for v in zip(
-                xsl, dxl, xdr[0].tolist(), dxd[0].tolist(), ddxd[0].tolist(),
+            al, dal, phil = zip(*[iblf.axis_terms_one(*v) for v in zip(
+                xsl, dxl, xdrl, dxd[0].tolist(), ddxd[0].tolist(),
                 self._kc_list, self._kz_list)])                                # (13), (18)
             oml = [a - b for a, b in zip(dxl, al)]                                   # (5)
             rows = np.array([xrl, dxl, al, dal, marg, phil, oml,
@@ -387,7 +397,7 @@ class IblfController:
         if self.batch == 1:
             twl = [math.tanh(o / d) for o, d in zip(oml, self._delta_list)]
             txl = [-k * o - f + w - ph * t for k, o, f, w, ph, t in zip(
-                self._kw_list, oml, phil, _w_dot_s(st.W, S)[0].tolist(),
+                self._kw_list, oml, phil, np.dot(st.W[0], S[0]).tolist(),
                 st.p_hat[0].tolist(), twl)]
             trl = [_dot(col, txl) for col in zip(*Jl)]                # (19) tau = J^T tau_x
             tanh_w, tau_x = np.array([twl, txl])[:, None, :]
@@ -447,28 +457,35 @@ class IblfController:
                 tau_raw = np.where(v, saturation.push_back(J, xr, kc, lim), tau_raw)
                 tau_x = np.where(v, np.where(violated_axes, -np.sign(xr), 0.0), tau_x)
         else:
-            shortfall = np.zeros_like(tau_raw)
+            shortfall = np.zeros(tau_raw.shape)
 
         # quiet: |tau_raw| <= lim on every joint (any_active_one), so the clip is the identity
         tau = tau_raw.copy() if quiet else np.minimum(np.maximum(tau_raw, -lim), lim)
         saturated = over
 
         # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or frozen
-        active = ~(saturated | violation)
-        if self.frozen:
-            active[:] = False
+        if self.batch == 1:             # one robot: the same on floats
+            active = np.array([not (self.frozen or saturated[0] or violation[0])])
+            st.dp = np.array([[o * t - sp * ph for o, t, sp, ph in zip(                 # (23)
+                oml, twl, self._sigma_p_list, st.p_hat[0].tolist())]])
+        else:
+            active = ~(saturated | violation)
+            if self.frozen:
+                active[:] = False
+            st.dp = omega * tanh_w - p.sigma_p * st.p_hat                          # (23)
         st.S, st.omega, st.active = S, omega, active                              # for (22)
-        st.dp = omega * tanh_w - p.sigma_p * st.p_hat                              # (23)
 
         diag = StepDiagnostics(
             x=x, dx=dx, z=z, omega=omega, alpha=alpha, dalpha=dalpha, tau_x=tau_x,
             tau_unsaturated=tau_nominal,
             weight_norms=_weight_norms(st.W),
             p_hat=st.p_hat.copy(), barrier_margin=margin, saturated=saturated,
-            violation=violation, adapted_dt=np.full(self.batch, h),
+            violation=violation,
+            adapted_dt=np.array([h]) if self.batch == 1 else np.full(self.batch, h),
             dt_capped=dt > p.max_adaptation_dt, shortfall=shortfall, singular_value=smin,
             near_singular=near)
-        if not np.isfinite(tau).all():       # cannot happen by construction; never publish NaN
+        # cannot happen by construction; never publish NaN (quiet: tau is trl)
+        if not (all(map(math.isfinite, trl)) if quiet else np.isfinite(tau).all()):
             raise NonFiniteInputError(f'internal error: non-finite effort {tau.tolist()}')
         return (tau[0] if single else tau), diag
 
@@ -524,10 +541,16 @@ def _w_dot_s(W: np.ndarray, S: np.ndarray) -> np.ndarray:
     return (W @ S[:, :, None])[:, :, 0]
 
 
+_VECDOT = getattr(np, 'vecdot', None)     # numpy >= 2.0 (python3-numpy of Noble: 1.26)
+
+
 def _weight_norms(W: np.ndarray) -> np.ndarray:
     """|W_i| per robot and axis (N, 3) of W (N, 3, l). One robot with a large basis (the
-    structured one): a BLAS dot per axis, a third of einsum's time at l ~ 7000."""
+    structured one): ``np.vecdot`` (numpy >= 2), else a BLAS dot per axis; either a fraction
+    of einsum's time at l ~ 7000."""
     if W.shape[0] == 1 and W.shape[2] > 1000:
+        if _VECDOT is not None:                      # numpy >= 2: one call, half the time
+            return np.sqrt(_VECDOT(W, W))
         return np.sqrt([[np.dot(r, r) for r in W[0]]])
     return np.sqrt(np.einsum('nil,nil->ni', W, W))
 
@@ -546,7 +569,7 @@ def check_dt(dt) -> float:
 def _check_plausible(arr: np.ndarray, names) -> None:
     """Each of the stacked inputs finite and within +-PLAUSIBLE_LIMIT, else an error
     naming the input and its values."""
-    if not (np.abs(arr) < PLAUSIBLE_LIMIT).all():      # also catches NaN
+    if not np.abs(arr).max() < PLAUSIBLE_LIMIT:       # also catches NaN (max is NaN)
         for name, a in zip(names, arr):
             if not np.isfinite(a).all():
                 raise NonFiniteInputError(f'{name} must be finite, got {a.tolist()}')

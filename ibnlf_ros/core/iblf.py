@@ -69,6 +69,7 @@ SCALAR = _ScalarOps()
 __all__ = [
     'f', 'divided_difference', 'rho', 'rho_bar', 'rho_bar_partials',
     'virtual_control', 'virtual_control_rate', 'barrier_term', 'iblf_value', 'axis_terms',
+    'axis_terms_one',
 ]
 
 _W_BRANCH = 0.5     # |w| above this: atanh(w) from f(x) - f(xd)
@@ -224,6 +225,51 @@ def axis_terms(x, dx, xd, dxd, ddxd, kc, kz, ops=NP):
     pieces = _pieces(x, xd, kc, ops)
     rb, drb_dx, drb_dxd = _rho_bar_partials_from(x, xd, kc, pieces)
     z = x - xd
+    alpha = -kz * z + dxd * rb                                                     # (13)
+    dalpha = -kz * (dx - dxd) + ddxd * rb + dxd * (drb_dx * dx + drb_dxd * dxd)
+    phi = kc * kc * z / ((kc - x) * (kc + x))                                      # (18)
+    return alpha, dalpha, phi
+
+
+_SERIES_COEFFS = tuple(1.0 / (2 * n + 3) for n in range(_N_SERIES - 1, -1, -1))
+
+
+def _f_one(u: float, kc: float) -> float:
+    """``f`` on floats."""
+    au = abs(u)
+    sign = math.copysign(1.0, u) if u else 0.0
+    return sign * 0.5 * math.log1p(2.0 * au / (kc - au))
+
+
+def axis_terms_one(x: float, dx: float, xd: float, dxd: float, ddxd: float, kc: float,
+                   kz: float) -> tuple[float, float, float]:
+    """``axis_terms(..., ops=SCALAR)`` for one axis, with each ``where`` as an ``if``: the
+    expressions of the branch taken, in the same order, so the result is the same to the last
+    bit (test_iblf checks it), without evaluating the branch that is thrown away. The node's
+    step calls it three times a sample."""
+    # _pieces
+    z = x - xd
+    kz_ = kc * abs(z)
+    D = ((kc - x) * (kc + xd) if z >= 0.0 else (kc - xd) * (kc + x)) + kz_
+    w = z * kc / D
+    aw = abs(w)
+    F = math.atanh(w) if aw <= _W_BRANCH else _f_one(x, kc) - _f_one(xd, kc)
+    L = 1.0 if w == 0.0 else F / w
+    if aw < _SERIES:                                   # _T: the series in w^2
+        w2 = w * w
+        T = 0.0 * w2
+        for a in _SERIES_COEFFS:
+            T = T * w2 + a
+    else:
+        T = (F - w) / (w * w * w)
+    # _rho_bar_partials_from
+    A = L * kc / D
+    ex = (kc - x) * (kc + x)
+    exd = (kc - xd) * (kc + xd)
+    rb = ex * A / kc
+    drb_dx = (-2.0 * x * A + (x * L - kc * w * T) * kc / D) / kc
+    drb_dxd = ex * (xd * L + kc * w * T) / (D * exd)
+    # axis_terms
     alpha = -kz * z + dxd * rb                                                     # (13)
     dalpha = -kz * (dx - dxd) + ddxd * rb + dxd * (drb_dx * dx + drb_dxd * dxd)
     phi = kc * kc * z / ((kc - x) * (kc + x))                                      # (18)

@@ -35,8 +35,9 @@ Evaluation. Each axis's Gaussians are normalised as exp(-(u_c^2 - min_c u_c^2)) 
 (to rounding) and it stays finite however far x is from the lattice. ``direct`` is the
 formula as written, vectorised over any leading shape (the batched path of many robots);
 one robot (Z of shape (12,) or (1, 12)) takes ``__call__``'s scalar path: the 3 short axes
-and the m factors on floats, then one outer product g (x) v, a few numpy calls instead of a
-few dozen (the controller node's step); the two agree to rounding (test_structured_basis).
+and the m factors on floats, then S as the outer product (g1 g2) (x) (g3 v), two numpy calls
+instead of a few dozen (the controller node's step); the two agree to rounding
+(test_structured_basis).
 ``layout()`` gives the constants of the evaluation to a compiled engine (engine.c's
 ``StructuredLayout``).
 """
@@ -173,5 +174,9 @@ class StructuredBasis:
         lim = self._limit
         if lim > 0.0 and (max(v) > lim or min(v) < -lim):
             v = [min(max(f, -lim), lim) for f in v]
+        # node (a, b, c) x factor k at ((a n2 + b) n3 + c) m + k: the outer product of
+        # g1_a g2_b (n1 n2) with g3_c v_k (n3 m), whose rows are long (n3 m), so numpy's
+        # inner loop runs n1 n2 times, not n1 n2 n3 times as for g (x) v with rows of m
+        g1, g2, g3 = gs
         mul = np.multiply.outer
-        return mul(mul(mul(gs[0], gs[1]), gs[2]), v).reshape(self.size)
+        return mul([a * b for a in g1 for b in g2], mul(g3, v)).reshape(self.size)

@@ -17,7 +17,10 @@ max |G_j| / L_j (joint 2 of the Panda), along gravity at the run's start (the si
 
 max over the box |G_j| is closed-form for the RRP arm and sampled for a URDF model (the draws
 and the bound are in ``ibnlf_ros.offline.draws``); the runs go through ``driver`` in chunks of
-``--batch`` (``driver.SAFETY``).
+``--batch`` (``driver.SAFETY``). ``--compiled`` runs the chunks on the compiled C engine
+(``ibnlf_ros.offline.engine``; RRP arm, no lost states or delays), as ``study --compiled``:
+the same draws, noise and disturbances, held to the numpy path to 1e-9
+(test_safety_study.py).
 
 Writes DIR/runs.csv (one row per run, the sweep's rows with ``set = sweep``), DIR/summary.json
 and DIR/figure.png. Exits 4 when a run inside the feasible set left the box.
@@ -206,6 +209,17 @@ def _figure(path: Path, sc, study, sweep, summary) -> None:
     driver.save_figure(fig, path, dpi=110)
 
 
+def _compiled_refusal(sc: Scenario, a) -> str | None:
+    """Why ``--compiled`` cannot run this study (the engine's own reasons, and the faults it
+    does not simulate), or None."""
+    from .engine.batch import unsupported
+    why = unsupported(sc)
+    if why is None and (a.drop_every or a.delay_steps):
+        why = (f'the compiled engine has no lost states or delays, got --drop-every '
+               f'{a.drop_every} --delay-steps {a.delay_steps}')
+    return why
+
+
 def main(argv=None) -> int:
     ap = driver.parser('safety', __doc__)
     ap.add_argument('--runs', type=int, default=200, help='runs in the feasible set (200)')
@@ -220,6 +234,9 @@ def main(argv=None) -> int:
     ap.add_argument('--sweep-duration', type=float, default=6.0, help='sweep run length [s]')
     ap.add_argument('--no-sweep', action='store_true', help='skip the sweep beyond the bound')
     ap.add_argument('--batch', type=int, default=250, help='runs simulated together (250)')
+    ap.add_argument('--compiled', action='store_true',
+                    help='simulate on the compiled C engine (RRP arm; agrees with the numpy '
+                         'path to about 1e-9; no --drop-every or --delay-steps)')
     a = ap.parse_args(argv)
     for name in ('runs', 'batch') + (() if a.no_sweep else ('sweep_runs',)):
         if getattr(a, name) < 1:
@@ -242,10 +259,16 @@ def main(argv=None) -> int:
         a.limit = driver.default_limit(a.limit, base)
         sc = with_limits(base, a.limit, tuple(a.noise), a.duration, a.seed)
         _ = sc.controller_params        # refuse bad limits before simulating
+        why = _compiled_refusal(sc, a) if a.compiled else None
     except (ScenarioError, ValueError) as exc:
         print(f'safety: {exc}', file=sys.stderr)
         return 2
-    faults = {'drop_every': a.drop_every, 'delay_steps': a.delay_steps}
+    if why is not None:                 # refused here, not by the first chunk
+        print(f'safety: --compiled: {why} (scenario {base.name}): run without --compiled',
+              file=sys.stderr)
+        return 2
+    faults = {'drop_every': a.drop_every, 'delay_steps': a.delay_steps,
+              'compiled': a.compiled}
     bar = ChunkBar(sys.stderr)
     t0 = time.perf_counter()
     print(f'safety: {a.runs} runs of {sc.name} in the feasible set, {a.duration:g} s each, '
@@ -262,7 +285,8 @@ def main(argv=None) -> int:
         steps += driver.robot_steps(ssc, levels.size * a.sweep_runs)
     wall = time.perf_counter() - t0
     meta = {'runs': a.runs, 'duration': sc.duration, 'seed': a.seed, 'noise': a.noise,
-            'drop_every': a.drop_every, 'delay_steps': a.delay_steps, 'wall_time': wall,
+            'drop_every': a.drop_every, 'delay_steps': a.delay_steps,
+            'engine': 'c' if a.compiled else 'numpy', 'wall_time': wall,
             'robot_steps_per_second': steps / wall,
             'command': driver.command_line('safety', argv)}
     summary = write_outputs(a.out, sc, study, sweep, meta)

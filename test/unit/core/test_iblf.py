@@ -130,3 +130,25 @@ def test_partials_finite_and_consistent_with_finite_differences(a, b):
         scale = 1.0 + abs(drx) + abs(drd)
         assert abs(fdx - drx) < 1e-4 * scale
         assert abs(fdd - drd) < 1e-4 * scale
+
+
+def test_the_one_axis_float_path_is_axis_terms_to_the_last_bit():
+    """axis_terms_one (the node's step, an ``if`` per branch) against axis_terms on floats
+    (ops=SCALAR, every ``where`` evaluating both branches): the same bits, on the cases above
+    (z = 0, tiny z, the series of T, the direct T, the far branch of atanh near the barrier)
+    and on random states with random gains; each branch of w is taken."""
+    rng = np.random.default_rng(7)
+    rows = [(x, xd, KC) for x, xd in _cases()]
+    for kc in (0.25, 1.3, 0.07):
+        a, b = rng.uniform(-0.9999, 0.9999, (2, 300))
+        rows += [(u * kc, v * kc, kc) for u, v in zip(a.tolist(), b.tolist())]
+    ws = []
+    for x, xd, kc in rows:
+        dx, dxd, ddxd, kz = rng.normal(size=3).tolist() + [float(rng.uniform(0.1, 50.0))]
+        want = iblf.axis_terms(x, dx, xd, dxd, ddxd, kc, kz, ops=iblf.SCALAR)
+        got = iblf.axis_terms_one(x, dx, xd, dxd, ddxd, kc, kz)
+        assert got == tuple(want), (x, xd, kc, got, want)        # exact: the same operations
+        ws.append(abs(iblf._pieces(x, xd, kc, iblf.SCALAR)[0]))
+    ws = np.array(ws)
+    assert (ws == 0.0).any() and ((ws > 0.0) & (ws < iblf._SERIES)).any()
+    assert ((ws >= iblf._SERIES) & (ws <= iblf._W_BRANCH)).any() and (ws > iblf._W_BRANCH).any()
