@@ -467,6 +467,63 @@ def _closed_loop_inputs(sc):
     return log['q'], log['dq'], np.asarray(xd), np.asarray(dxd), np.asarray(ddxd)
 
 
+def _baseline_controller(rev: str, tmp: Path):
+    """``IblfController`` of git revision ``rev``: its ibnlf_ros (``git archive``) under
+    ``tmp`` as the package ``ibnlf_ros_at_rev``, the absolute imports renamed, so that it
+    runs in this process beside today's (the core imports only numpy and itself)."""
+    import importlib
+    import re
+    arch = subprocess.run(['git', '-C', str(ROOT), 'archive', rev, 'ibnlf_ros'],
+                          check=True, capture_output=True).stdout
+    subprocess.run(['tar', '-x', '-C', str(tmp)], input=arch, check=True)
+    pkg = tmp / 'ibnlf_ros_at_rev'
+    (tmp / 'ibnlf_ros').rename(pkg)
+    for f in pkg.rglob('*.py'):
+        f.write_text(re.sub(r'\bibnlf_ros\b', 'ibnlf_ros_at_rev', f.read_text()))
+    sys.path.insert(0, str(tmp))
+    try:
+        return importlib.import_module('ibnlf_ros_at_rev.core.controller').IblfController
+    finally:
+        sys.path.remove(str(tmp))
+
+
+def bench_general_vs_baseline(quick: bool, rev: str) -> dict:
+    """The node's step (as ``bench_general``: one robot, 1-D inputs, along each preset's own
+    closed loop from the paper's start) of this tree beside git revision ``rev``'s, sample
+    by sample, on ``general`` and ``tuned``; also the largest difference of the efforts and
+    of |W_i| between the two (the change is to be exact to rounding)."""
+    from ibnlf_ros.core.controller import IblfController
+    from ibnlf_ros.scenario import load_scenario
+    dur = 1.0 if quick else 4.0
+    out = {'baseline_rev': subprocess.run(['git', '-C', str(ROOT), 'rev-parse', '--short',
+                                           rev], check=True, capture_output=True,
+                                          text=True).stdout.strip(), 'sim_seconds': dur}
+    with tempfile.TemporaryDirectory(prefix='ibnlf-bench-rev-') as tmp:
+        Old = _baseline_controller(rev, Path(tmp))
+        for name in ('general', 'tuned'):
+            sc = load_scenario(name, dur)
+            q, dq, xd, dxd, ddxd = _closed_loop_inputs(sc)
+            ctl = {'baseline': Old(sc.controller_params), 'this': IblfController(
+                sc.controller_params)}
+            times = {k: [] for k in ctl}
+            diff = 0.0
+            for k in range(q.shape[0]):          # interleaved: both see the same machine
+                got = []
+                for key, c in ctl.items():
+                    t0 = time.perf_counter()
+                    tau, d = c.step(q[k], dq[k], xd[k], dxd[k], ddxd[k], 0.001 if k else 0.0)
+                    times[key].append(time.perf_counter() - t0)
+                    got.append((tau, d.weight_norms))
+                diff = max(diff, float(np.max(np.abs(got[0][0] - got[1][0]))),
+                           float(np.max(np.abs(got[0][1] - got[1][1]))))
+            b, t = stats(times['baseline']), stats(times['this'])
+            out[name] = {'baseline': b, 'this': t,
+                         'ratio_baseline_to_this_median': b['median_us'] / t['median_us'],
+                         'ratio_baseline_to_this_p99': b['p99_us'] / t['p99_us'],
+                         'max_abs_diff_tau_and_weight_norms': diff}
+    return out
+
+
 def bench_general(quick: bool) -> dict:
     """The node's step (``IblfController.step`` on one robot, 1-D inputs as the node passes
     them) with ``general`` beside ``tuned``'s, interleaved sample by sample along each
@@ -1028,6 +1085,9 @@ def main(argv=None) -> int:
                     help='core offline fast general pingpong blackout lockstep realtime '
                     'recorder play analysis memory live (core offline fast general start no ROS '
                     'node)')
+    ap.add_argument('--baseline', default=None, metavar='REV',
+                    help='general: also time the node step of git revision REV beside this '
+                    "tree's, interleaved (e.g. --baseline HEAD~1)")
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
@@ -1051,6 +1111,10 @@ def main(argv=None) -> int:
     if 'general' in want:
         progress('general: the node step with the structured basis, and C beside numpy')
         out['general'] = bench_general(a.quick)
+        if a.baseline:
+            progress(f'general: the node step beside revision {a.baseline}\'s')
+            out['general']['node_step_vs_baseline'] = bench_general_vs_baseline(a.quick,
+                                                                              a.baseline)
     rate = None
     if 'pingpong' in want or 'lockstep' in want:
         progress('controller node latency and bare ping-pong')

@@ -254,6 +254,7 @@ class IblfController:
     def _set(self, params: ControllerParams) -> None:
         self.params = params
         self.rbf = make_basis(params.nn, self.n_joints)     # RBF or structured (issue 18)
+        self._one_basis = hasattr(self.rbf, 'one')          # S of one robot from floats
         self._lists(params)
 
     def _check_joints(self, params: ControllerParams) -> None:
@@ -378,7 +379,7 @@ class IblfController:
                              [a - b for a, b in zip(xl, xd[0].tolist())]])          # (4)
             xr, dx, alpha, dalpha, margin, phi, omega, z = rows[:, None, :]
             Z = rows[:4].reshape(1, 12)
-            violated_axes = margin <= 0.0
+            violated_axes = margin <= 0.0 if any_violation else None   # read only then
             violation = np.array([any_violation])
         else:
             dx = (J @ dq[:, :, None])[:, :, 0]
@@ -392,7 +393,10 @@ class IblfController:
             alpha, dalpha, phi = iblf.axis_terms(xs, dx, xdr, dxd, ddxd, kc, p.kz)   # (13), (18)
             omega = dx - alpha                                                       # (5)
             Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
-        S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)                   # (N, l)
+        if self.batch == 1 and self._one_basis:     # the structured basis from the floats
+            S = self.rbf.one([*xrl, *dxl, *al, *dal], dql)[None]                  # (1, l)
+        else:
+            S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)               # (N, l)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
         if self.batch == 1:
             twl = [math.tanh(o / d) for o, d in zip(oml, self._delta_list)]
@@ -400,8 +404,11 @@ class IblfController:
                 self._kw_list, oml, phil, np.dot(st.W[0], S[0]).tolist(),
                 st.p_hat[0].tolist(), twl)]
             trl = [_dot(col, txl) for col in zip(*Jl)]                # (19) tau = J^T tau_x
-            tanh_w, tau_x = np.array([twl, txl])[:, None, :]
-            tau_raw = np.array([trl])
+            if self.n_joints == 3:
+                tanh_w, tau_x, tau_raw = np.array([twl, txl, trl])[:, None, :]
+            else:
+                tanh_w, tau_x = np.array([twl, txl])[:, None, :]
+                tau_raw = np.array([trl])
         else:
             tanh_w = np.tanh(omega / p.delta)
             tau_x = -p.kw * omega - phi + _w_dot_s(st.W, S) - st.p_hat * tanh_w

@@ -152,12 +152,14 @@ class StructuredBasis:
         dq = np.asarray(dq, dtype=float)
         if Z.shape in ((12,), (1, 12)) and dq.shape in ((self.n_joints,),
                                                         Z.shape[:-1] + (self.n_joints,)):
-            S = self._one(Z.ravel().tolist(), dq.ravel().tolist())
+            S = self.one(Z.ravel().tolist(), dq.ravel().tolist())
             return S if Z.ndim == 1 else S[None]
         return self.direct(Z, dq)
 
-    def _one(self, z: list, dq: list) -> np.ndarray:
-        """S (l,) of one robot: ``direct``'s expressions on floats, up to g (x) v."""
+    def one(self, z: list, dq: list) -> np.ndarray:
+        """S (l,) of one robot from Z (12 floats) and dq (n floats), unchecked (the
+        controller's step has them as floats already): ``direct``'s expressions on floats,
+        up to the outer product."""
         exp = math.exp
         gs = []
         for (c, k), xi in zip(self._axes_lists, z):
