@@ -24,7 +24,13 @@ The node's decisions, in its order (``controller_node._on_state``), sample by sa
   and the one that reproduces the recorded command kept (a few candidates live side by side
   while they agree). That schedule is then used with the new gains. Before the first
   reference the controller holds its current position, as the node does;
-- a fault between samples (``fault`` command: stale state) drops the pending adaptation step.
+- a fault between samples (``fault`` command: stale state) drops the pending adaptation step;
+- W_hat and p_hat start from the parameter set's ``weights_file`` when it names one, read and
+  checked as the node does at configure (a file of another basis, law, joints or model is
+  refused, naming the difference); a missing file is an error: the run cannot be
+  reproduced without it. A relative path is read from replay's working directory, and the
+  file must hold the weights as they were at configure (``~/save_weights`` may have
+  overwritten it since: then ``reproduces_recording`` is false).
 
 Not in a bag, so not replayed: ``~/reset_adaptation`` and ``~/freeze_adaptation`` calls. A
 run that used them shows up as ``reproduces_recording: false`` from their sample on.
@@ -56,11 +62,13 @@ from ..core.controller import IblfController
 from ..core.errors import ReferenceError_
 from ..core.reference import PointTrajectory, ReferenceManager
 from ..core.supervisor import Supervisor, SupervisorSettings
+from ..core.weights import WeightsFileError, load_into, read_weights
 from ..params.controller import (
     CONTROLLER_NODE,
     CONTROLLER_SCHEMA,
     controller_params_from,
     kinematics_from,
+    weights_identity,
 )
 from ..params.spec import merge
 from .analyze import _label, _param_value
@@ -261,6 +269,25 @@ def _gains(values: Mapping, where: str):
         raise ReplayError(f'{where}: {exc}') from None
 
 
+def _start_weights(core, values: Mapping, params, kin) -> str | None:
+    """W_hat and p_hat from the parameter set's ``weights_file``, as the node loads them at
+    configure (refused unless the file belongs to this basis, law, joints and model); the
+    path read, or None when ``weights_file`` is empty (W_hat(0) = weight_initial)."""
+    source = values.get('weights_file') or ''
+    if not source:
+        return None
+    path = Path(source).expanduser()
+    try:
+        saved = read_weights(path, weights_identity(values, kin, params=params))
+    except WeightsFileError as exc:
+        raise ReplayError(f"the run started from weights_file {source!r}, and replay starts "
+                          f"from it too, as the node did at configure: {exc}. Pass the file "
+                          f"as it was then with --set 'weights_file:=PATH', or --set "
+                          f"'weights_file:=\"\"' to start from weight_initial") from None
+    load_into(core, saved.W, saved.p_hat)
+    return str(path)
+
+
 class _Controller:
     """The controller node's per-sample state and decisions, without ROS."""
 
@@ -270,6 +297,7 @@ class _Controller:
         self.joints = list(values['joints']) if values['robot'] == 'rrp' else \
             list(self.kin.joint_names)
         self.core = IblfController(params, self.kin)
+        self.weights_file = _start_weights(self.core, values, params, self.kin)
         self.sup = Supervisor(_settings(values))
         self.refs = ReferenceManager()
         self.last_cmd = np.zeros(len(self.joints))
@@ -535,6 +563,7 @@ def replay(bag, out, params_file=None, sets=()) -> dict:
     initial, sets_at, applied = schedule_sets(base_over)
     rows, schedule, ctl, mismatch = _run(samples, sets_at, initial, refs)
     recorded_rows = rows
+    recorded_weights = ctl.weights_file
     # 2. the new gains over the same samples and schedule
     if overrides and run.parameter_sets:
         initial, sets_at, applied = schedule_sets(overrides)
@@ -589,6 +618,8 @@ def replay(bag, out, params_file=None, sets=()) -> dict:
         'gains': 'recorded' if not overrides else
                  ('recorded with overrides' if run.parameter_sets else 'from --params'),
         'overrides': {k: v for k, v in overrides.items()},
+        'weights_file': ctl.weights_file,
+        'recorded_gains_weights_file': recorded_weights,
         'samples': int(keep.sum()),
         'states_in_bag': n,
         'states_without_recorded_command': int(np.sum(answered & ~has_cmd)),

@@ -87,6 +87,59 @@ def test_safety_command_refuses_bad_arguments(tmp_path):
     assert res.returncode == 2 and '--runs must be >= 1, got 0' in res.stderr
 
 
+def _close(a, b, tol=1e-9) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return np.allclose(a, b, rtol=tol, atol=tol * max(1.0, float(np.max(np.abs(a)))))
+
+
+def test_safety_compiled_agrees_with_the_numpy_path_on_general(tmp_path):
+    """`safety general --compiled` (the C engine through driver.SAFETY) against the same
+    command on the numpy path: the same draws, so the same outcome counts, and every
+    metric of summary.json to 1e-9, the sweep's too; its most overloaded level leaves the
+    box, so the counts are not trivially zero. The CSV rows (rounded by the writer) agree."""
+    from ibnlf_ros.offline import safety
+    args = ['general', '--runs', '3', '--duration', '0.6', '--seed', '4', '--batch', '16',
+            '--sweep-runs', '1', '--sweep-duration', '1.6']      # level 1.2 leaves the box
+    out = {}
+    for engine in ('numpy', 'c'):
+        d = tmp_path / engine
+        rc = safety.main(args + ['--out', str(d)] + (['--compiled'] if engine == 'c' else []))
+        assert rc == 0
+        out[engine] = (json.loads((d / 'summary.json').read_text()),
+                       list(csv.DictReader(open(d / 'runs.csv'))))
+    (a, ra), (b, rb) = out['numpy'], out['c']
+    assert (a['engine'], b['engine']) == ('numpy', 'c')
+    fa, fb = a['feasible'], b['feasible']
+    for k in ('runs', 'runs_with_violations', 'runs_diverged', 'total_violations', 'kinds'):
+        assert fa[k] == fb[k], k
+    for k in ('worst_abs_x_over_kc', 'max_load_ratio', 'peak_shortfall', 'median_rms_z_late',
+              'worst_rms_z_late', 'max_weight_norm', 'peak_tau'):
+        assert _close(fa[k], fb[k]), (k, fa[k], fb[k])
+    assert len(a['sweep']) == len(b['sweep'])
+    for sa, sb in zip(a['sweep'], b['sweep']):
+        assert sa['violation_rate'] == sb['violation_rate'] and sa['diverged'] == sb['diverged']
+        assert _close(sa['worst_abs_x_over_kc'], sb['worst_abs_x_over_kc']), (sa, sb)
+        assert _close(sa['median_peak_shortfall'], sb['median_peak_shortfall']), (sa, sb)
+    assert any(r['violation_rate'] > 0 for r in a['sweep'])      # some runs left the box
+    assert len(ra) == len(rb)
+    for x, y in zip(ra, rb):
+        assert (x['set'], x['run'], x['kind'], x['violations']) == \
+            (y['set'], y['run'], y['kind'], y['violations'])
+        for k in ('max_abs_x_over_kc', 'rms_z_late', 'max_weight_norm', 'peak_shortfall'):
+            assert abs(float(x[k]) - float(y[k])) <= 1e-4 * max(1.0, abs(float(x[k]))), (k, x, y)
+
+
+def test_safety_compiled_refuses_what_the_engine_does_not_simulate(tmp_path, capsys):
+    from ibnlf_ros.offline import safety
+    rc = safety.main(['tuned', '--runs', '2', '--compiled', '--drop-every', '5', '--out',
+                      str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert ('--compiled: the compiled engine has no lost states or delays, got --drop-every 5 '
+            '--delay-steps 0 (scenario tuned): run without --compiled') in err
+    assert not (tmp_path / 'summary.json').exists()
+
+
 # Four draws of `safety tuned --runs 1000 --seed 1` (runs 248, 279, 582, 924): every joint near
 # its bound from t = 0, the NN untrained. They left the box (up to 17 kc) before tracking
 # yielded to the brakes (saturation.yield_to_safety) and the brake planned with a true mass

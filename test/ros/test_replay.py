@@ -266,3 +266,43 @@ def test_a_bad_state_and_a_stale_state_are_reproduced_as_faults(ros, tmp_path):
     doc, _ = run_replay(bag, tmp_path / 'same')
     assert doc['max_abs_effort_diff'] <= TOLERANCE and doc['reproduces_recording'], doc
     assert doc['samples'] == 400 and doc['faults'] == 1 and doc['references'] == []
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_run_that_started_from_a_weights_file_is_reproduced_from_it(tmp_path, capsys):
+    """A demo whose controller starts from a weights file (learned offline by `simulate
+    --weights-out`, read by the node's weights_file at configure): replay starts from the
+    same file and reproduces every command. From weight_initial instead (--set
+    weights_file:="") the commands differ, so the file mattered; without the file the
+    replay refuses, naming it."""
+    import yaml
+    from rosutil import LIB, Procs, new_domain, require_install
+    require_install()
+    w = tmp_path / 'paper.weights.npz'
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.simulate', PAPER,
+                        '--duration', '1', '--no-figure', '--out', str(tmp_path / 'sim'),
+                        '--weights-out', str(w)], capture_output=True, text=True, timeout=600,
+                       cwd=ROOT)
+    assert r.returncode == 0 and w.is_file(), r.stderr[-3000:]
+    sc = yaml.safe_load(open(PAPER))
+    sc['ibnlf_controller']['ros__parameters']['weights_file'] = str(w)
+    scenario = tmp_path / 'paper-warm.yaml'
+    scenario.write_text(yaml.safe_dump(sc))
+    env = Procs(tmp_path, new_domain()).env
+    r = subprocess.run([str(LIB / 'demo'), '--scenario', str(scenario), '--out',
+                        str(tmp_path / 'run'), '--duration', '1'], env=env, capture_output=True,
+                       text=True, timeout=600, start_new_session=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    bag = tmp_path / 'run' / 'bag'
+    doc, _ = run_replay(bag, tmp_path / 'same')
+    assert doc['weights_file'] == str(w) and doc['recorded_gains_weights_file'] == str(w)
+    assert doc['max_abs_effort_diff'] <= TOLERANCE and doc['reproduces_recording'], doc
+    doc0, _ = run_replay(bag, tmp_path / 'zero', '--set', 'weights_file:=""')
+    assert doc0['weights_file'] is None and doc0['recorded_gains_weights_file'] == str(w)
+    assert doc0['reproduces_recording'] and doc0['max_abs_effort_diff'] > 1e-3
+    w.rename(tmp_path / 'elsewhere.npz')
+    assert main([str(bag), '--out', str(tmp_path / 'gone')]) == 2
+    err = capsys.readouterr().err
+    assert f"the run started from weights_file {str(w)!r}" in err and 'no such file' in err
+    assert "--set 'weights_file:=PATH'" in err
