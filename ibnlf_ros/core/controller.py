@@ -491,8 +491,10 @@ class IblfController:
             adapted_dt=np.array([h]) if self.batch == 1 else np.full(self.batch, h),
             dt_capped=dt > p.max_adaptation_dt, shortfall=shortfall, singular_value=smin,
             near_singular=near)
-        # cannot happen by construction; never publish NaN (quiet: tau is trl)
-        if not (all(map(math.isfinite, trl)) if quiet else np.isfinite(tau).all()):
+        # cannot happen by construction; never publish NaN (quiet, 3 joints: tau is trl;
+        # a redundant arm adds the null-space term to it)
+        if not (all(map(math.isfinite, trl)) if quiet and self.n_joints == 3
+                else np.isfinite(tau).all()):
             raise NonFiniteInputError(f'internal error: non-finite effort {tau.tolist()}')
         return (tau[0] if single else tau), diag
 
