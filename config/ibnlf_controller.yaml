@@ -95,6 +95,8 @@ ibnlf_controller:
     state_timeout: 0.5
     # Publish the state topics every N-th sample
     state_decimation: 1
+    # Also publish the state as the eight older geometry_msgs/Vector3Stamped topics (~/task_position, ...), beside ~/controller_state; for tools written for them. Off: one message per sample (read-only)
+    state_vector_topics: false
     # On a fault: zero effort, or hold the last valid command; adaptation is frozen either way
     fault_action: 'zero_effort'
     # Publish the command and state topics with KEEP_ALL history, so a stalled subscriber (a recorder) loses nothing; for simulations. False: KEEP_LAST 100, which never blocks the control loop (a real arm) (read-only)

@@ -43,6 +43,14 @@ from ..bag.reader import (
     open_run,
 )
 from ..core.metrics import DEFAULT_WINDOW
+from ..state_layout import (
+    STATE_TOPIC,
+    STATE_TYPE,
+    VECTOR_TYPE,
+    StateLayoutError,
+    columns,
+    decode_state_batch,
+)
 from .report import (
     format_comparison,
     format_learning,
@@ -53,14 +61,22 @@ from .report import (
 )
 from .streaming import Envelope, LearningCurve, StreamingMetrics
 
-__all__ = ['load_run', 'analyze', 'main', 'REQUIRED_TOPICS', 'PARAMS_SUFFIX', 'GAIN_PARAMS']
+__all__ = ['load_run', 'analyze', 'main', 'REQUIRED_TOPICS', 'PARAMS_SUFFIX', 'GAIN_PARAMS',
+           'STATE_FORMS', 'state_form_of']
 
 NS = '/ibnlf_controller'
+CMD_TOPIC = '/effort_controller/commands'
+# the state in one labelled message a sample (sensor_msgs/JointState, docs/topics.md) ...
+STATE_MSG_TOPIC = f'{NS}/{STATE_TOPIC}'
+# ... or, in bags of older runs (and with state_vector_topics), one Vector3Stamped a quantity
 REQUIRED_TOPICS = (f'{NS}/task_position', f'{NS}/task_reference', f'{NS}/weight_norms',
-                   '/effort_controller/commands')
+                   CMD_TOPIC)
 VECTOR_TOPICS = {'x': f'{NS}/task_position', 'x_ref': f'{NS}/task_reference',
                  'weight_norms': f'{NS}/weight_norms', 'margin': f'{NS}/barrier_margin'}
-CMD_TOPIC = '/effort_controller/commands'
+# what each analysis stream takes from the labelled message: its quantity (labels <q>.x|y|z)
+STATE_QUANTITIES = {'x': 'task_position', 'x_ref': 'task_reference',
+                    'weight_norms': 'weight_norms', 'margin': 'barrier_margin'}
+STATE_FORMS = ('auto', 'message', 'vector3')
 PARAMS_SUFFIX = 'parameters_in_effect'
 GAIN_PARAMS = ('kc', 'kz', 'kw', 'gamma', 'sigma', 'sigma_p', 'delta', 'effort_limit')
 
@@ -205,6 +221,9 @@ class _Run:
         self.recovered = None
         self.bin_size = 1
         self._releasing = None
+        self.state_form = None                   # 'message' or 'vector3' (state_form_of)
+        self.state_labels = None                 # the labels of ~/controller_state
+        self.state_cols = None
 
     # -- gain changes ---------------------------------------------------------------------
     def on_params_in_effect(self, stamp_ns: int, params: dict) -> None:
@@ -371,8 +390,10 @@ def _source(rb):
     return _RosbagsSource(rb.open_path)
 
 
-def _read(path, window: float, collect: bool = False) -> _Run:
+def _read(path, window: float, collect: bool = False, form: str = 'auto') -> _Run:
     """Stream one bag through a _Run. BagInputError for anything it cannot read."""
+    if form not in STATE_FORMS:
+        raise BagInputError(f'state form {form!r}; expected one of {list(STATE_FORMS)}')
     run = _Run(path, window, collect)
     rb = open_run(path)
     run.recovered = rb.recovered
@@ -383,13 +404,15 @@ def _read(path, window: float, collect: bool = False) -> _Run:
     except Exception as exc:                      # noqa: BLE001 - foreign or broken bags
         raise BagInputError(f'{path}: cannot be read as a recorded run of this controller '
                             f'({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); '
-                            f'expected an MCAP bag with the topics {list(REQUIRED_TOPICS)}'
-                            ) from None
+                            f'expected an MCAP bag with {CMD_TOPIC} and {STATE_MSG_TOPIC} (or '
+                            f'the older {list(REQUIRED_TOPICS[:3])})') from None
     try:
         try:
-            _stream(run, src, path)
+            _stream(run, src, path, form)
         except BagInputError:
             raise
+        except StateLayoutError as exc:
+            raise BagInputError(f'{path}: {exc}') from None
         except Exception as exc:                  # noqa: BLE001 - flipped bytes and the like
             first = str(exc).splitlines()[0][:200] if str(exc) else ''
             raise BagInputError(f'{path}: corrupted bag: reading its messages failed '
@@ -401,26 +424,72 @@ def _read(path, window: float, collect: bool = False) -> _Run:
     return run
 
 
-def _stream(run: _Run, reader, path) -> None:
+def state_form_of(conns, path, form: str = 'auto') -> str:
+    """Which form of the controller's state the analysis reads from a bag's connections
+    (``.topic``, ``.msgtype``, ``.msgcount``): 'message' (~/controller_state) or 'vector3'
+    (the eight older topics). 'auto' takes the message when it has messages, else the
+    older topics; a bag with both forms (state_vector_topics) gives the same result from
+    either. BagInputError naming what is there and what was expected."""
+    types, counts = {}, {}
+    for c in conns:
+        types.setdefault(c.topic, set()).add(c.msgtype)
+        counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+    topics = sorted(types)
+
+    def check(required):
+        missing = [t for t in required if t not in types]
+        if missing:
+            return (f'lacks the topics {missing} that the analysis needs (it has {topics})')
+        for t in required:
+            if counts.get(t, 0) == 0:
+                return f'has no messages on {t}; nothing to analyse'
+        return None
+
+    has_msg = STATE_MSG_TOPIC in types
+    if has_msg and types[STATE_MSG_TOPIC] != {STATE_TYPE}:
+        seen = sorted(types[STATE_MSG_TOPIC])
+        if form == 'message' or not (form == 'auto' and check(REQUIRED_TOPICS) is None):
+            raise BagInputError(f'{path}: {STATE_MSG_TOPIC} is {", ".join(seen)}; expected '
+                                f'{STATE_TYPE} (labelled state, docs/topics.md)')
+        has_msg = False
+    if form == 'message' or (form == 'auto' and has_msg and counts.get(STATE_MSG_TOPIC, 0)):
+        why = check((STATE_MSG_TOPIC, CMD_TOPIC))
+        if why is not None:
+            raise BagInputError(f'{path}: {why}')
+        return 'message'
+    why = check(REQUIRED_TOPICS)
+    if why is not None:
+        if form == 'auto' and check((CMD_TOPIC,)) is None:
+            why = (f'lacks the controller state: neither {STATE_MSG_TOPIC} ({STATE_TYPE}) nor '
+                   f'the older {list(REQUIRED_TOPICS[:3])} ({VECTOR_TYPE}) with messages '
+                   f'(it has {topics})')
+        raise BagInputError(f'{path}: {why}')
+    for t in VECTOR_TOPICS.values():
+        if t in types and types[t] != {VECTOR_TYPE}:
+            raise BagInputError(f'{path}: {t} is {", ".join(sorted(types[t]))}; expected '
+                                f'{VECTOR_TYPE}')
+    return 'vector3'
+
+
+def _stream(run: _Run, reader, path, form: str = 'auto') -> None:
     conns = reader.connections
-    topics = {c.topic for c in conns}
-    missing = [t for t in REQUIRED_TOPICS if t not in topics]
-    if missing:
-        raise BagInputError(f'{path}: lacks the topics {missing} that the analysis needs '
-                            f'(it has {sorted(topics)})')
+    form = state_form_of(conns, path, form)
     counts = {}
     for c in conns:
         counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
-    for t in REQUIRED_TOPICS:
-        if counts.get(t, 0) == 0:
-            raise BagInputError(f'{path}: has no messages on {t}; nothing to analyse')
-    run.bin_size = max(1, math.ceil(counts[VECTOR_TOPICS['x']] / FIGURE_BINS))
-    raws = {k: [] for k in ('x', 'x_ref', 'weight_norms', 'margin', 'tau')}
+    raws = {k: [] for k in ('x', 'x_ref', 'weight_norms', 'margin', 'tau', 'state')}
     xlog: list[int] = []
-    by_topic = {v: k for k, v in VECTOR_TOPICS.items()}
+    if form == 'message':
+        run.bin_size = max(1, math.ceil(counts[STATE_MSG_TOPIC] / FIGURE_BINS))
+        by_topic = {STATE_MSG_TOPIC: 'state'}
+        xraw = raws['state']
+    else:
+        run.bin_size = max(1, math.ceil(counts[VECTOR_TOPICS['x']] / FIGURE_BINS))
+        by_topic = {v: k for k, v in VECTOR_TOPICS.items()}
+        xraw = raws['x']
+    run.state_form = form
     by_topic[CMD_TOPIC] = 'tau'
     sink = {c.id: raws[by_topic[c.topic]] for c in conns if c.topic in by_topic}
-    xraw = raws['x']
     params_topics = sorted({c.topic for c in conns if c.topic.endswith(PARAMS_SUFFIX) and
                             c.msgtype == 'rcl_interfaces/msg/ParameterEvent'},
                            key=lambda s: (s != f'{NS}/{PARAMS_SUFFIX}', s))
@@ -449,7 +518,8 @@ def _stream(run: _Run, reader, path) -> None:
     run.messages += n + other
     _batch(run, raws, xlog, final=True)
     if not run.segments:
-        raise BagInputError(f'{path}: no state has all of {list(REQUIRED_TOPICS)} with the '
+        topics = [STATE_MSG_TOPIC, CMD_TOPIC] if form == 'message' else list(REQUIRED_TOPICS)
+        raise BagInputError(f'{path}: no state has all of {topics} with the '
                             'same stamp; nothing to analyse')
 
 
@@ -481,6 +551,18 @@ def _batch(run: _Run, raws: dict, xlog: list, final: bool = False) -> None:
         if raws[k]:
             parts[k] = decode_vector3_stamped_batch(raws[k])
             raws[k].clear()
+    if raws['state']:
+        t_s, labels, v_s = decode_state_batch(raws['state'], STATE_MSG_TOPIC)
+        raws['state'].clear()
+        if run.state_labels != labels:
+            if run.state_labels is not None:
+                raise StateLayoutError(f'{STATE_MSG_TOPIC}: two layouts in one run: labels '
+                                       f'changed from {run.state_labels} to {labels}; '
+                                       'expected one')
+            run.state_cols = columns(labels, STATE_QUANTITIES.values(), STATE_MSG_TOPIC)
+            run.state_labels = labels
+        for k, q in STATE_QUANTITIES.items():
+            parts[k] = (t_s, v_s[:, run.state_cols[q]])
     if raws['tau']:
         t_c, tau_c, other = decode_commands_batch(raws['tau'])
         raws['tau'].clear()
@@ -514,10 +596,10 @@ def _batch(run: _Run, raws: dict, xlog: list, final: bool = False) -> None:
         run.push_rows(np.zeros(0, dtype=np.int64), {}, final)
 
 
-def load_run(path, window: float = DEFAULT_WINDOW) -> dict:
+def load_run(path, window: float = DEFAULT_WINDOW, state_form: str = 'auto') -> dict:
     """Read one bag into full arrays: t [s], t_ns, x, x_ref, z, tau, weight_norms, kc (of
     the first segment), plus the segments. For tests and short bags; ``analyze`` streams."""
-    run = _read(path, window, collect=True)
+    run = _read(path, window, collect=True, form=state_form)
     ts, rows = [], {k: [] for k in (*JOINED, 'stamp')}
     for s in run.segments:
         for t, r in s.collect:
@@ -532,10 +614,12 @@ def load_run(path, window: float = DEFAULT_WINDOW) -> dict:
             'box_center': run.segments[0].center,
             'segments': [(s.t_start, s.kc.tolist(), s.changes) for s in run.segments],
             'messages': run.messages, 'recovered': run.recovered,
+            'state_form': run.state_form,
             'label': _label(Path(path)), 'source': str(path)}
 
 
-def analyze(paths, out: Path, window: float = DEFAULT_WINDOW, scenario: str = '') -> dict:
+def analyze(paths, out: Path, window: float = DEFAULT_WINDOW, scenario: str = '',
+            state_form: str = 'auto') -> dict:
     """Analyse bags into DIR/metrics.json and DIR/figure.png; returns the items (metrics of
     each run or segment), a summary of each run (source, recovered, lost_messages), the
     wall time and the number of messages read."""
@@ -544,7 +628,7 @@ def analyze(paths, out: Path, window: float = DEFAULT_WINDOW, scenario: str = ''
     t0 = time.perf_counter()
     items, series, runs = [], [], []
     for p in paths:
-        run = _read(p, window)
+        run = _read(p, window, form=state_form)
         try:
             losses = bag_losses(p)
         except BagInputError:
@@ -554,7 +638,8 @@ def analyze(paths, out: Path, window: float = DEFAULT_WINDOW, scenario: str = ''
             items.append(m)
             series.append(s)
         runs.append({'source': str(p), 'recovered': run.recovered, 'lost_messages': losses,
-                     'messages': run.messages, 'segments': len(run.segments)})
+                     'messages': run.messages, 'segments': len(run.segments),
+                     'state_form': run.state_form})
     out.mkdir(parents=True, exist_ok=True)
     doc = items[0] if len(items) == 1 else {'runs': items, 'comparison': True}
     write_metrics(out / 'metrics.json', doc)
@@ -598,9 +683,13 @@ def main(argv=None) -> int:
     ap.add_argument('--window', default=DEFAULT_WINDOW,
                     help='late window for the metrics [s] (default 4)')
     ap.add_argument('--scenario', default='', help='scenario name to put in metrics.json')
+    ap.add_argument('--state-form', choices=STATE_FORMS, default='auto',
+                    help='which form of the controller state to read: ~/controller_state '
+                    '(message), the older Vector3Stamped topics (vector3), or auto: the '
+                    'message if the bag has it, else the older topics (default)')
     a = ap.parse_args(argv)
     try:
-        res = analyze(a.bags, a.out, a.window, a.scenario)
+        res = analyze(a.bags, a.out, a.window, a.scenario, a.state_form)
     except BagInputError as exc:
         print(f'analyze: {exc}', file=sys.stderr)
         return 2

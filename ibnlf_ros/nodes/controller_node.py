@@ -20,6 +20,7 @@ then nothing. ``autostart`` (default true) configures and activates at start-up,
 
 from __future__ import annotations
 
+import array
 import os
 import threading
 import time
@@ -55,6 +56,7 @@ from ..params.controller import (
     weights_identity,
 )
 from ..params.ros import declare_schema, install_validator, read_schema
+from ..state_layout import STATE_LABELS, STATE_TOPIC, STATE_TOPICS
 from .conversions import (
     MessageError,
     command_msg,
@@ -64,8 +66,9 @@ from .conversions import (
 )
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 
-__all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS', 'PARAMETERS_QOS',
-           'LATCHED_QOS', 'PATH_POINTS', 'default_weights_path']
+__all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPIC', 'STATE_TOPICS',
+           'STATE_LABELS', 'PARAMETERS_QOS', 'LATCHED_QOS', 'PATH_POINTS',
+           'default_weights_path']
 
 REFERENCE_QOS = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -76,12 +79,9 @@ PARAMETERS_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 LATCHED_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 PATH_POINTS = 500          # ~/reference_path: at most this many points a trajectory
-# topic -> the diagnostics field it carries (docs/topics.md)
-STATE_TOPICS = {
-    'task_position': 'x', 'task_reference': 'x_ref', 'tracking_error': 'z',
-    'velocity_error': 'omega', 'task_force': 'tau_x', 'weight_norms': 'weight_norms',
-    'robust_gains': 'p_hat', 'barrier_margin': 'barrier_margin',
-}
+# the diagnostics fields of ~/controller_state, in the order of its labels (STATE_LABELS);
+# x_ref is the reference sampled, the others are row 0 of StepDiagnostics
+_STATE_FIELDS = tuple(STATE_TOPICS.values())
 _S = TransitionCallbackReturn
 
 
@@ -159,10 +159,20 @@ class ControllerNode(LifecycleNode):
         # the state topics go without the default QoS-event handlers (fewer waitables for the
         # executor); the command topic keeps them: a QoS mismatch there is what users must see
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}', qos,
-                                                       event_callbacks=quiet)
-                           for name in STATE_TOPICS}
-        self._state_msgs = {name: Vector3Stamped() for name in STATE_TOPICS}
+        # ~/controller_state: the whole state of a sample in one labelled message
+        # (sensor_msgs/JointState: header.stamp, name = labels, position = values)
+        self.state_pub = self.create_publisher(JointState, f'~/{STATE_TOPIC}', qos,
+                                               event_callbacks=quiet)
+        self._state_msg = JointState()
+        self._state_msg.header.frame_id = self.frame_id
+        self._state_msg.name = list(STATE_LABELS)
+        # the eight older Vector3Stamped topics, one a quantity, if asked for
+        self.state_pubs = {}
+        if values['state_vector_topics']:
+            self.state_pubs = {name: self.create_publisher(Vector3Stamped, f'~/{name}', qos,
+                                                           event_callbacks=quiet)
+                               for name in STATE_TOPICS}
+        self._state_msgs = {name: Vector3Stamped() for name in self.state_pubs}
         for m in self._state_msgs.values():
             m.header.frame_id = self.frame_id
         self.box_pub = self.create_publisher(Marker, '~/constraint_box', LATCHED_QOS)
@@ -348,7 +358,7 @@ class ControllerNode(LifecycleNode):
         if self.values.get('lossless_outputs'):
             # a simulation: every reader (a recorder behind after a stall) gets the tail
             end = time.monotonic() + 10.0
-            for pub in (self.cmd_pub, *self.state_pubs.values()):
+            for pub in (self.cmd_pub, self.state_pub, *self.state_pubs.values()):
                 while not pub.wait_for_all_acked(Duration(nanoseconds=100_000_000)) and \
                         time.monotonic() < end:
                     pass
@@ -624,13 +634,22 @@ class ControllerNode(LifecycleNode):
             self._publish_state(answered, d, xd)
 
     def _publish_state(self, t_ns: int, d, xd) -> None:
+        """The state of one sample, stamped t_ns [ns]: ~/controller_state, and the eight
+        Vector3Stamped topics if state_vector_topics. ``d`` is a StepDiagnostics (row 0 of
+        x, z, omega, tau_x, weight_norms, p_hat, barrier_margin is used), ``xd`` the reference
+        sampled (3,)."""
         sec, nsec = divmod(t_ns, 1_000_000_000)
-        for name, field in STATE_TOPICS.items():
-            v = (xd if field == 'x_ref' else getattr(d, field)[0]).tolist()
-            m = self._state_msgs[name]          # reused: publish serialises at once
-            m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
-            m.vector.x, m.vector.y, m.vector.z = v
-            self.state_pubs[name].publish(m)
+        rows = [xd if f == 'x_ref' else getattr(d, f)[0] for f in _STATE_FIELDS]
+        values = np.concatenate(rows).astype(np.float64, copy=False)
+        m = self._state_msg                     # reused: publish serialises at once
+        m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+        m.position = array.array('d', values.tobytes())
+        self.state_pub.publish(m)
+        for (name, pub), v in zip(self.state_pubs.items(), rows):
+            mv = self._state_msgs[name]
+            mv.header.stamp.sec, mv.header.stamp.nanosec = sec, nsec
+            mv.vector.x, mv.vector.y, mv.vector.z = v.tolist()
+            pub.publish(mv)
 
     def _fault(self, reason: str, answered: int | None) -> None:
         """The fault action: zero (or the last) effort, marked as a fault, adaptation frozen
@@ -679,7 +698,8 @@ class ControllerNode(LifecycleNode):
             # the fewest matched readers of any output topic: a recorder matched on them all
             # (the demo waits for it before the plant starts)
             ('outputs_matched', min(pub.get_subscription_count()
-                                    for pub in (self.cmd_pub, *self.state_pubs.values()))),
+                                    for pub in (self.cmd_pub, self.state_pub,
+                                                *self.state_pubs.values()))),
             ('ignored_states', self.ignored_states),
             ('reference_active', self.refs.active or bool(self._inbox.references)),
             ('adaptation_frozen', frozen),

@@ -149,6 +149,9 @@ CONTROLLER_SCHEMA = (
        's', min=0.0, min_exclusive=True, max=3600.0),
     _P('state_decimation', 'int', 1, 'Publish the state topics every N-th sample', min=1,
        max=1000000),
+    _P('state_vector_topics', 'bool', False, 'Also publish the state as the eight older '
+       'geometry_msgs/Vector3Stamped topics (~/task_position, ...), beside ~/controller_state; '
+       'for tools written for them. Off: one message per sample', read_only=True),
     _P('fault_action', 'string', 'zero_effort',
        'On a fault: zero effort, or hold the last valid command; adaptation is frozen either way',
        choices=FAULT_ACTIONS),

@@ -19,6 +19,7 @@ from ibnlf_ros.analysis import analyze as an
 from ibnlf_ros.bag.msgdefs import msgdef
 from ibnlf_ros.bag.writer import BagWriter, TopicInfo
 from ibnlf_ros.core.metrics import compute_metrics
+from ibnlf_ros.state_layout import STATE_LABELS
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
@@ -26,6 +27,8 @@ NS = '/ibnlf_controller'
 VEC = 'geometry_msgs/msg/Vector3Stamped'
 CMD = 'std_msgs/msg/Float64MultiArray'
 PEV = 'rcl_interfaces/msg/ParameterEvent'
+JS = 'sensor_msgs/msg/JointState'
+STATE = f'{NS}/controller_state'
 GAINS = {'kc': [0.25, 1.3, 1.3], 'kz': [5.0, 5.0, 5.0], 'kw': [100.0, 10.0, 10.0],
          'gamma': [100.0] * 3, 'sigma': [1.0] * 3, 'sigma_p': [0.1] * 3, 'delta': [0.1] * 3,
          'effort_limit': [1000.0] * 3}
@@ -42,6 +45,21 @@ def vec(ns, v):
                vector=T['geometry_msgs/msg/Vector3'](x=float(v[0]), y=float(v[1]),
                                                      z=float(v[2])))
     return bytes(TS.serialize_cdr(m, VEC))
+
+
+def state(ns, values, labels=STATE_LABELS, velocity=(), frame='world'):
+    """~/controller_state as the controller publishes it, serialised by rosbags."""
+    m = T[JS](header=T['std_msgs/msg/Header'](stamp=_time(ns), frame_id=frame),
+              name=list(labels), position=np.asarray(values, dtype=float),
+              velocity=np.asarray(velocity, dtype=float), effort=np.zeros(0))
+    return bytes(TS.serialize_cdr(m, JS))
+
+
+def state_values(x, x_ref, wn, margin):
+    """The 24 values of a sample in the order of STATE_LABELS (the quantities that the
+    analysis does not read get distinct filler values)."""
+    fill = np.arange(3.0)
+    return np.concatenate([x, x_ref, x - x_ref, fill + 10, fill + 20, wn, fill + 30, margin])
 
 
 def cmd(ns, tau):
@@ -84,16 +102,20 @@ def series(n, dt_ns=1_000_000, t0_ns=0, seed=0):
 
 def write_bag(path, stamps, x, x_ref, tau, wn, in_effect=(), parameter_events=(),
               log_ns=None, params_topic=f'{NS}/parameters_in_effect', margin=True,
-              close=True, flush_every=0):
-    """A controller bag: the state topics of each sample at its log time, parameter sets on
+              close=True, flush_every=0, form='vector3'):
+    """A controller bag: the state of each sample at its log time, parameter sets on
     ~/parameters_in_effect [(state stamp, params, log index)] or /parameter_events
-    [(log index, params, new?)]."""
+    [(log index, params, new?)]. ``form``: the older Vector3Stamped topics ('vector3'),
+    ~/controller_state ('message') or both, as with state_vector_topics ('both')."""
+    vectors, message = form in ('vector3', 'both'), form in ('message', 'both')
     bag = BagWriter(Path(path)).open()
     for name, typ in ((f'{NS}/task_position', VEC), (f'{NS}/task_reference', VEC),
                       (f'{NS}/weight_norms', VEC), (f'{NS}/barrier_margin', VEC),
+                      (STATE, JS),
                       ('/effort_controller/commands', CMD), (params_topic, PEV),
                       ('/parameter_events', PEV)):
-        if name == f'{NS}/barrier_margin' and not margin:
+        if name == f'{NS}/barrier_margin' and not margin or \
+                (typ == VEC and not vectors) or (typ == JS and not message):
             continue
         bag.add_topic(TopicInfo(name, typ, msgdef(typ)))
     log = WALL0 + np.arange(len(stamps)) * 1_000_000 if log_ns is None else log_ns
@@ -105,11 +127,15 @@ def write_bag(path, stamps, x, x_ref, tau, wn, in_effect=(), parameter_events=()
         if k in pe:
             p, new = pe[k]
             bag.write('/parameter_events', pevent(lt, p, changed=not new), lt)
-        bag.write(f'{NS}/task_position', vec(st, x[k]), lt)
-        bag.write(f'{NS}/task_reference', vec(st, x_ref[k]), lt)
-        bag.write(f'{NS}/weight_norms', vec(st, wn[k]), lt)
-        if margin:
-            bag.write(f'{NS}/barrier_margin', vec(st, 1.0 - np.abs(x[k]) / kc), lt)
+        m_k = 1.0 - np.abs(x[k]) / kc
+        if message:
+            bag.write(STATE, state(st, state_values(x[k], x_ref[k], wn[k], m_k)), lt)
+        if vectors:
+            bag.write(f'{NS}/task_position', vec(st, x[k]), lt)
+            bag.write(f'{NS}/task_reference', vec(st, x_ref[k]), lt)
+            bag.write(f'{NS}/weight_norms', vec(st, wn[k]), lt)
+            if margin:
+                bag.write(f'{NS}/barrier_margin', vec(st, m_k), lt)
         bag.write('/effort_controller/commands', cmd(st, tau[k]), lt)
         if k in ie:                          # published after the sample that used it
             s, p = ie[k]
@@ -148,12 +174,13 @@ def assert_same_metrics(got, ref, tol=1e-12):
 
 # -- streaming equals the full computation ---------------------------------------------------
 
-@pytest.fixture(scope='module')
-def streaming_bag(tmp_path_factory):
-    """One 6000-sample bag (and its arrays) that every window's test reads, none writes."""
+@pytest.fixture(scope='module', params=['vector3', 'message'])
+def streaming_bag(tmp_path_factory, request):
+    """One 6000-sample bag (and its arrays) that every window's test reads, none writes:
+    with the older Vector3Stamped topics, and with ~/controller_state."""
     path = tmp_path_factory.mktemp('streaming') / 'b'
     arrays = series(6000)
-    write_bag(path, *arrays, in_effect=[(arrays[0][0], GAINS, 0)])
+    write_bag(path, *arrays, in_effect=[(arrays[0][0], GAINS, 0)], form=request.param)
     return path, arrays
 
 
@@ -174,12 +201,13 @@ def test_streaming_metrics_equal_compute_metrics_on_the_full_arrays(tmp_path, mo
     assert doc['lost_messages'] == {}
 
 
-def test_the_rosbags_path_gives_the_same_metrics(tmp_path, monkeypatch):
+@pytest.mark.parametrize('form', ['vector3', 'message'])
+def test_the_rosbags_path_gives_the_same_metrics(tmp_path, monkeypatch, form):
     """Bags without a chunk index are read with rosbags: same numbers."""
     stamps, x, x_ref, tau, wn = series(4000)
     write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn,
               in_effect=[(stamps[0], GAINS, 0), (stamps[2500], dict(GAINS, kw=[1.0] * 3),
-                                                 2510)], flush_every=300)
+                                                 2510)], flush_every=300, form=form)
     ours = an.analyze([tmp_path / 'b'], tmp_path / 'o1', window=0.5)['items']
     monkeypatch.setattr(an.IndexedMcap, 'open', classmethod(lambda cls, p: None))
     ref = an.analyze([tmp_path / 'b'], tmp_path / 'o2', window=0.5)['items']
@@ -188,10 +216,13 @@ def test_the_rosbags_path_gives_the_same_metrics(tmp_path, monkeypatch):
         assert a == b
 
 
-def test_the_full_arrays_of_load_run_are_what_was_written(tmp_path):
+@pytest.mark.parametrize('form', ['vector3', 'message'])
+def test_the_full_arrays_of_load_run_are_what_was_written(tmp_path, form):
     stamps, x, x_ref, tau, wn = series(3000)
-    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)])
+    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, in_effect=[(stamps[0], GAINS, 0)],
+              form=form)
     run = an.load_run(tmp_path / 'b')
+    assert run['state_form'] == form
     assert np.array_equal(run['t_ns'], stamps)
     assert np.array_equal(run['x'], x) and np.array_equal(run['tau'], tau)
     assert np.array_equal(run['weight_norms'], wn) and np.array_equal(run['x_ref'], x_ref)
@@ -277,9 +308,10 @@ def test_parameter_events_fallback_places_a_change_by_the_recorders_clock(tmp_pa
     assert res['items'][0]['kc'] == GAINS['kc']
 
 
-def test_kc_comes_from_the_barrier_margin_when_nothing_else_gives_it(tmp_path):
+@pytest.mark.parametrize('form', ['vector3', 'message'])
+def test_kc_comes_from_the_barrier_margin_when_nothing_else_gives_it(tmp_path, form):
     stamps, x, x_ref, tau, wn = series(2000)
-    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, params_topic='/unrelated')
+    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, params_topic='/unrelated', form=form)
     res = an.analyze([tmp_path / 'b'], tmp_path / 'o')
     assert np.allclose(res['items'][0]['kc'], GAINS['kc'], rtol=1e-9)
 
@@ -505,3 +537,126 @@ def test_old_synthetic_bags_and_several_runs_still_analyse_with_the_learning_fig
         assert len(m['learning']['rms_z']) == 1            # 3 s: one (short) window
         assert m['learning']['rms_z'][0] == pytest.approx(m['rms_z_total'], rel=1e-12)
     assert (tmp_path / 'o' / 'learning.png').stat().st_size > 20_000
+
+
+# -- the two forms of the controller state ----------------------------------------------------
+
+def _same_item(a, b):
+    """Two metrics items equal to 1e-12 (the learning summary too)."""
+    assert a.keys() == b.keys()
+    assert_same_metrics({k: v for k, v in a.items() if k != 'learning'},
+                        {k: v for k, v in b.items() if k != 'learning'})
+    la, lb = a['learning'], b['learning']
+    assert la.keys() == lb.keys()
+    for k in la:
+        assert np.allclose(np.asarray(la[k], float), np.asarray(lb[k], float), rtol=1e-12,
+                           atol=1e-15, equal_nan=True), k
+
+
+def test_a_bag_with_both_forms_gives_the_same_analysis_from_either(tmp_path, monkeypatch):
+    """state_vector_topics on: the same run read from ~/controller_state and from the eight
+    Vector3Stamped topics gives the same metrics, segments and figure data."""
+    monkeypatch.setattr(an, 'BATCH', 1009)
+    monkeypatch.setattr(an, 'FIGURE_BINS', 300)
+    stamps, x, x_ref, tau, wn = series(5000)
+    ie = [(stamps[0], GAINS, 0), (stamps[3000], dict(GAINS, kw=[1.0] * 3), 3004)]
+    write_bag(tmp_path / 'b', stamps, x, x_ref, tau, wn, in_effect=ie, form='both')
+    res = {f: an.analyze([tmp_path / 'b'], tmp_path / f, window=0.5, state_form=f)
+           for f in ('message', 'vector3', 'auto')}
+    assert [r['runs'][0]['state_form'] for r in res.values()] == ['message', 'vector3',
+                                                                   'message']
+    items = {f: r['items'] for f, r in res.items()}
+    assert len(items['message']) == 2
+    # equal but for the last bits of sums: the batches hold 1 message a sample in one form
+    # and 5 in the other, so the streaming sums are added in other groupings
+    for f in ('vector3', 'auto'):
+        for a, b in zip(items['message'], items[f]):
+            assert a.keys() == b.keys()
+            _same_item(a, b)
+    t = (stamps - stamps[0]) * 1e-9
+    ref = metrics_of(t[:3000], x[:3000], x_ref[:3000], tau[:3000], wn[:3000], GAINS['kc'], 0.5)
+    assert_same_metrics(items['message'][0], ref)
+    docs = [json.loads((tmp_path / f / 'metrics.json').read_text())['runs'] for f in res]
+    for runs in docs[1:]:
+        for a, b in zip(docs[0], runs):
+            _same_item(a, b)
+    # the figure's data: the envelopes and learning curves of each segment
+    series_of = {f: [s for _, s in an._read(tmp_path / 'b', 0.5, form=f).items('b', '')]
+                 for f in ('message', 'vector3')}
+    for a, b in zip(*series_of.values()):
+        for k in ('t', 'x', 'x_ref', 'z', 'tau', 'weight_norms'):
+            assert np.array_equal(a[k], b[k]), k          # min/max envelopes: no sums
+        assert a['envelope'] and b['envelope'] and a['kc'].tolist() == b['kc'].tolist()
+        for k in ('t', 'rms_z', 'weight_norms'):
+            assert np.allclose(a['learning'][k], b['learning'][k], rtol=1e-12, atol=1e-15), k
+    full = {f: an.load_run(tmp_path / 'b', state_form=f) for f in ('message', 'vector3')}
+    for k in ('t_ns', 'x', 'x_ref', 'tau', 'weight_norms'):
+        assert np.array_equal(full['message'][k], full['vector3'][k]), k
+    assert np.array_equal(full['message']['t_ns'], stamps)
+
+
+def _state_bag(path, raws, with_cmd=True, typ=JS):
+    bag = BagWriter(Path(path)).open()
+    bag.add_topic(TopicInfo(STATE, typ, msgdef(typ)))
+    if with_cmd:
+        bag.add_topic(TopicInfo('/effort_controller/commands', CMD, msgdef(CMD)))
+    for k, raw in enumerate(raws):
+        lt = WALL0 + k * 1_000_000
+        bag.write(STATE, raw, lt)
+        if with_cmd:
+            bag.write('/effort_controller/commands', cmd(k * 1_000_000, [0.0] * 3), lt)
+    bag.close()
+    return path
+
+
+@pytest.mark.parametrize('case, raws, words', [
+    ('labels', [state(k * 1_000_000, np.zeros(24), labels=[f'v{i}' for i in range(24)])
+                for k in range(5)],
+     ["'v0'", "lack ['task_position.x'", 'expected the labels']),
+    ('short', [state(k * 1_000_000, np.zeros(21), labels=STATE_LABELS[:21])
+               for k in range(5)], ["lack ['barrier_margin.x'"]),
+    ('repeated', [state(k * 1_000_000, np.zeros(24),
+                        labels=('task_position.x',) * 2 + STATE_LABELS[2:]) for k in range(5)],
+     ["repeat ['task_position.x']"]),
+    ('velocity', [state(k * 1_000_000, np.zeros(24), velocity=np.zeros(24)) for k in range(5)],
+     ['24 velocities', 'expected one position per name and no velocity']),
+    ('changed', [state(0, np.zeros(24))] + [state(k * 1_000_000, np.zeros(24), labels=[
+        lab.replace('task_', 'cartesian_') for lab in STATE_LABELS]) for k in range(1, 5)],
+     ['two layouts in one run', 'cartesian_position.x']),
+])
+def test_a_foreign_or_bad_state_layout_is_refused_naming_what_was_seen(tmp_path, case, raws,
+                                                                       words):
+    bag = _state_bag(tmp_path / case, raws)
+    r = run_cli(bag, '--out', tmp_path / 'o')
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
+    assert str(bag) in lines[0] and STATE in lines[0]
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def test_a_state_topic_of_another_type_is_refused_naming_the_type(tmp_path):
+    bag = _state_bag(tmp_path / 'b', [vec(k * 1_000_000, [0.0, 0.0, 0.0]) for k in range(3)],
+                     typ=VEC)
+    with pytest.raises(an.BagInputError, match=r'controller_state is geometry_msgs/msg/'
+                       r'Vector3Stamped; expected sensor_msgs/msg/JointState'):
+        an.load_run(bag)
+    # --state-form vector3 on a bag with only the new form: says what is missing
+    stamps, x, x_ref, tau, wn = series(100)
+    write_bag(tmp_path / 'm', stamps, x, x_ref, tau, wn, form='message')
+    with pytest.raises(an.BagInputError, match=r"lacks the topics \['/ibnlf_controller/"
+                       r"task_position'"):
+        an.load_run(tmp_path / 'm', state_form='vector3')
+    with pytest.raises(an.BagInputError, match=r"state form 'vectors'; expected one of"):
+        an.load_run(tmp_path / 'm', state_form='vectors')
+
+
+def test_a_bag_with_commands_but_no_state_names_both_forms(tmp_path):
+    bag = BagWriter(tmp_path / 'b').open()
+    bag.add_topic(TopicInfo('/effort_controller/commands', CMD, msgdef(CMD)))
+    bag.write('/effort_controller/commands', cmd(0, [0.0] * 3), WALL0)
+    bag.close()
+    r = run_cli(tmp_path / 'b', '--out', tmp_path / 'o')
+    assert r.returncode == 2
+    assert f'neither {STATE} (sensor_msgs/msg/JointState) nor the older' in r.stderr, r.stderr
