@@ -124,9 +124,11 @@ def _wait(pred, timeout: float, what: str, spin) -> None:
 
 def run_demo(scenario: str, out: Path, duration: float | None = None,
              startup_timeout: float = 60.0, stall_timeout: float = 60.0,
-             live: dict | None = None) -> dict:
+             live: dict | None = None, state_vector_topics: bool = False) -> dict:
     """``live``: None, or the live view's {'host', 'port', 'wait_clients'}; with
-    ``wait_clients`` N > 0 the run starts once N clients have subscribed to it."""
+    ``wait_clients`` N > 0 the run starts once N clients have subscribed to it.
+    ``state_vector_topics``: the controller also publishes the eight older Vector3Stamped
+    state topics (the bag then holds both forms)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -196,7 +198,8 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
         # stalled recorder), not a stale arm; 1 s gave one spurious stale-state ERROR per run
         L.start('controller', [*_exe('controller'), '--ros-args', '--params-file', params,
                                '-p', 'state_decimation:=1', '-p', 'state_timeout:=5.0',
-                               '-p', 'lossless_outputs:=true'])
+                               '-p', 'lossless_outputs:=true', '-p',
+                               f'state_vector_topics:={str(state_vector_topics).lower()}'])
         _wait(lambda: state['ref'] or not L.alive('controller'), startup_timeout,
               'the controller to accept the reference', spin)
         if not L.alive('controller'):
@@ -289,6 +292,9 @@ def main(argv=None) -> int:
                     help='port of the live view (default 8765; 0: any free port)')
     ap.add_argument('--live-wait', type=int, default=0, metavar='N',
                     help='with --live: start the run once N clients subscribed (default 0)')
+    ap.add_argument('--state-vector-topics', action='store_true',
+                    help='the controller also publishes the eight older Vector3Stamped '
+                    'state topics beside ~/controller_state (the bag holds both forms)')
     a = ap.parse_args(argv)
     if not 0 <= a.live_port <= 65535:
         ap.error(f'--live-port must be in [0, 65535], got {a.live_port}')
@@ -298,7 +304,8 @@ def main(argv=None) -> int:
             if a.live else None)
     out = a.out or Path('results') / f'{Path(a.scenario).stem}-{time.strftime("%Y%m%d-%H%M%S")}'
     try:
-        res = run_demo(a.scenario, out, a.duration, live=live)
+        res = run_demo(a.scenario, out, a.duration, live=live,
+                       state_vector_topics=a.state_vector_topics)
     except (ScenarioError, FileExistsError) as exc:
         print(f'demo: {exc}', file=sys.stderr)
         return 2
@@ -344,16 +351,20 @@ def main(argv=None) -> int:
 def incomplete_topics(bag, plant: dict) -> dict:
     """Topics of a lockstep run with fewer messages in the bag than the plant sent:
     {topic: (in the bag, expected)}. One state per step plus the first, and one answer
-    and eight state topics for each (state_decimation 1, as the demo runs)."""
+    and one ~/controller_state for each (state_decimation 1, as the demo runs); the eight
+    older state topics too if the bag has any of them (state_vector_topics)."""
     if plant.get('mode') != 'lockstep' or 'steps' not in plant:
         return {}
     from .bag.reader import bag_counts
-    from .nodes.controller_node import STATE_TOPICS
+    from .state_layout import STATE_TOPIC, STATE_TOPICS
     states = int(plant['steps']) + 1
     want = {t: states for t in ('/joint_states', '/clock', '/plant/end_effector',
-                                '/effort_controller/commands')}
-    want.update({f'/ibnlf_controller/{t}': states for t in STATE_TOPICS})
+                                '/effort_controller/commands',
+                                f'/ibnlf_controller/{STATE_TOPIC}')}
     counts = bag_counts(bag)
+    vectors = [f'/ibnlf_controller/{t}' for t in STATE_TOPICS]
+    if any(t in counts for t in vectors):
+        want.update({t: states for t in vectors})
     return {t: (counts.get(t, 0), n) for t, n in want.items() if counts.get(t, 0) < n}
 
 

@@ -60,7 +60,8 @@ def _nodes(context):
              parameters=[str(scenario), run]),
         Node(package='ibnlf_ros', executable='controller', name='ibnlf_controller',
              output='screen', parameters=[str(scenario), {
-                 'state_decimation': 1, 'state_timeout': 5.0, 'lossless_outputs': True}]),
+                 'state_decimation': 1, 'state_timeout': 5.0, 'lossless_outputs': True,
+                 'state_vector_topics': get('state_vector_topics').lower() == 'true'}]),
         plant,
         RegisterEventHandler(OnProcessExit(target_action=plant, on_exit=[
             EmitEvent(event=Shutdown(reason='the plant finished the scenario'))])),
@@ -75,5 +76,8 @@ def generate_launch_description() -> LaunchDescription:
                               description="sim time to run [s]; empty: the scenario's"),
         DeclareLaunchArgument('bag', default_value='',
                               description='rosbag2 directory to create'),
+        DeclareLaunchArgument('state_vector_topics', default_value='false',
+                              description='true: the controller also publishes the eight '
+                              'older Vector3Stamped state topics'),
         OpaqueFunction(function=_nodes),
     ])

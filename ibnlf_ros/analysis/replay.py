@@ -63,6 +63,14 @@ from ..params.controller import (
     kinematics_from,
 )
 from ..params.spec import merge
+from ..state_layout import (
+    STATE_TOPIC,
+    STATE_TYPE,
+    VECTOR_TYPE,
+    StateLayoutError,
+    columns,
+    decode_state,
+)
 from .analyze import _label, _param_value
 
 __all__ = ['replay', 'main', 'ReplayError', 'RecordedRun', 'read_run', 'parse_set',
@@ -80,6 +88,8 @@ JOINT_STATES = '/joint_states'
 COMMANDS = '/effort_controller/commands'
 STATE_SUFFIXES = {'z': '/tracking_error', 'omega': '/velocity_error',
                   'margin': '/barrier_margin', 'x_ref': '/task_reference'}
+# the same quantities in ~/controller_state (labels <quantity>.x|y|z, docs/topics.md)
+STATE_QUANTITIES = {k: v.lstrip('/') for k, v in STATE_SUFFIXES.items()}
 
 
 class ReplayError(ValueError):
@@ -149,18 +159,32 @@ def read_run(path) -> RecordedRun:
                 elif typ == 'rcl_interfaces/msg/ParameterEvent' and \
                         topic.endswith('/parameters_in_effect'):
                     want[topic] = 'parameter_sets'
-                elif typ == 'geometry_msgs/msg/Vector3Stamped':
+                elif typ == VECTOR_TYPE:
                     for key, suffix in STATE_SUFFIXES.items():
                         if topic.endswith(f'/{CONTROLLER_NODE}{suffix}'):
                             want[topic] = key
+                elif typ == STATE_TYPE and topic.endswith(f'/{CONTROLLER_NODE}/{STATE_TOPIC}'):
+                    want[topic] = 'state'
+            if 'state' in want.values():
+                # one form is enough: the labelled message when the bag has it (both forms
+                # carry the same values, with state_vector_topics)
+                want = {t: k for t, k in want.items() if k not in STATE_SUFFIXES}
             missing = [t for t, k in ((JOINT_STATES, 'states'), (COMMANDS, 'commands'))
                        if k not in want.values()]
             if missing:
                 raise ReplayError(f'{path}: the bag lacks {missing} (it has {sorted(chans)}); '
                                   'replay needs the recorded states and commands of a run')
             run = RecordedRun([], [], [], [], {k: {} for k in STATE_SUFFIXES}, want)
+            cols = None
             for _, ch, m in reader.iter_messages(topics=list(want), log_time_order=True):
                 kind = want[ch.topic]
+                if kind == 'state':
+                    stamp, labels, values = decode_state(bytes(m.data), ch.topic)
+                    if cols is None or cols[0] != labels:
+                        cols = (labels, columns(labels, STATE_QUANTITIES.values(), ch.topic))
+                    for key, q in STATE_QUANTITIES.items():
+                        run.recorded[key][stamp] = values[cols[1][q]]
+                    continue
                 msg = store.deserialize_cdr(bytes(m.data), chans[ch.topic])
                 if kind == 'states':
                     run.states.append((m.publish_time, msg))
@@ -180,6 +204,8 @@ def read_run(path) -> RecordedRun:
     except (McapError, ValueError, KeyError, OSError) as exc:
         if isinstance(exc, ReplayError | BagInputError):
             raise
+        if isinstance(exc, StateLayoutError):
+            raise ReplayError(f'{path}: {exc}') from None
         raise ReplayError(f'{path}: cannot read the bag ({type(exc).__name__}: {exc})') from None
     # by publication time, which orders one publisher's messages (log times can tie)
     run.states.sort(key=lambda s: s[0])

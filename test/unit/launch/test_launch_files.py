@@ -210,7 +210,7 @@ def test_controller_launch_refuses_a_missing_params_file(monkeypatch, tmp_path):
 def test_demo_launch_arguments_nodes_and_shutdown(monkeypatch, tmp_path, install):
     mod = _load(monkeypatch, 'demo.launch.py')
     declared, out = _run(mod, scenario='tuned', duration='2.5', bag=str(tmp_path / 'b'))
-    assert set(declared) == {'scenario', 'duration', 'bag'}
+    assert set(declared) == {'scenario', 'duration', 'bag', 'state_vector_topics'}
     nodes = [e for e in out if type(e).__name__ == 'Node']
     assert {n.kwargs['executable'] for n in nodes} == {'record', 'reference', 'controller',
                                                        'plant'} <= _executables()
@@ -222,6 +222,11 @@ def test_demo_launch_arguments_nodes_and_shutdown(monkeypatch, tmp_path, install
     for name in ('plant', 'reference', 'controller'):
         assert by[name]['parameters'][0] == scenario
     assert by['controller']['parameters'][1]['lossless_outputs'] is True
+    # one state message a sample; the older Vector3Stamped topics on request
+    assert by['controller']['parameters'][1]['state_vector_topics'] is False
+    _, both = _run(mod, scenario='tuned', state_vector_topics='true')
+    (ctrl,) = [e for e in both if e.kwargs.get('executable') == 'controller']
+    assert ctrl.kwargs['parameters'][1]['state_vector_topics'] is True
     nodes_by = {n.kwargs['executable']: n for n in nodes}
     tuned = yaml.safe_load(Path(scenario).read_text())
     assert _applied(nodes_by['plant'])['duration'] == 2.5        # the argument beats /**
