@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import struct
 import sys
 import threading
 
@@ -44,12 +45,14 @@ from rclpy.qos import (
     ReliabilityPolicy,
 )
 from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker
 
 from ..bag.msgdefs import msgdef
 from ..nodes.controller_node import LATCHED_QOS, PARAMETERS_QOS
 from ..nodes.hotpath import DirectCallbackGroup, DirectLoop, StartupError, run_node, take_latest
 from ..params.controller import CONTROLLER_NODE, CONTROLLER_SCHEMA
+from ..state_layout import STATE_TOPIC, STATE_TYPE, StateLayoutError, columns, labels_of
 from . import channels as C
 
 __all__ = ['LiveNode', 'main', 'SAMPLE_QOS', 'ros_value', 'python_of', 'is_loopback',
@@ -226,6 +229,13 @@ class LiveNode(Node):
 
         group = DirectCallbackGroup()          # the executor never waits on these
         self._state = []
+        # ~/controller_state (one labelled message a sample), then the eight older
+        # Vector3Stamped topics (a controller with state_vector_topics, or an older one)
+        topic = f'{self.ctrl}/{STATE_TOPIC}'
+        sub = self.create_subscription(JointState, topic, lambda m: None, SAMPLE_QOS,
+                                       raw=True, callback_group=group)
+        self._state.append((STATE_TOPIC, sub, ros_channel(topic, STATE_TYPE)))
+        self._state_cols = None                # (labels, task_position columns)
         for name in C.STATE_TOPICS:
             topic = f'{self.ctrl}/{name}'
             sub = self.create_subscription(Vector3Stamped, topic, lambda m: None, SAMPLE_QOS,
@@ -308,13 +318,16 @@ class LiveNode(Node):
             t = C.stamp_ns_of_cdr(raw)
             ch.log(raw, log_time=t)
             t_max = t if t_max is None else max(t_max, t)
-            if name == 'task_position':
-                x = (t, deserialize_message(raw, Vector3Stamped))
-        if x is not None:
-            t, m = x
+            if name == STATE_TOPIC:
+                x = (t,) + self._position_of(raw, ch.topic())
+            elif name == 'task_position' and x is None:
+                m = deserialize_message(raw, Vector3Stamped)
+                x = (t, m.header.frame_id, (m.vector.x, m.vector.y, m.vector.z))
+        if x is not None and x[2] is not None:
+            t, frame, xyz = x
             self.shown += 1
-            self.frame_id = m.header.frame_id or self.frame_id
-            self.trail.add(t, (m.vector.x, m.vector.y, m.vector.z))
+            self.frame_id = frame or self.frame_id
+            self.trail.add(t, xyz)
             with self._lock:
                 s = self.sets.at(t)
             if s is not None and 'kc' in s:
@@ -323,6 +336,20 @@ class LiveNode(Node):
         if t_max is not None and t_max != self._last_t:
             self._last_t = t_max
             self.server.broadcast_time(t_max)
+
+    def _position_of(self, raw: bytes, topic: str):
+        """(frame_id, x) of a ~/controller_state message; (None, None) for a layout without
+        task_position (warned once a while): it is still forwarded as it came."""
+        try:
+            _, frame, labels, off, n = labels_of(raw, topic)
+            if self._state_cols is None or self._state_cols[0] != labels:
+                self._state_cols = (labels, columns(labels, ['task_position'], topic)[
+                    'task_position'])
+        except StateLayoutError as exc:
+            self.get_logger().warning(f'no trail from {exc}', throttle_duration_sec=10.0)
+            return None, None
+        values = struct.unpack_from(f'<{n}d', raw, off)
+        return frame, tuple(values[i] for i in self._state_cols[1])
 
     def _publish_scene(self) -> None:
         if self._last_t is None:

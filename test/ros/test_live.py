@@ -1,5 +1,7 @@
 """The live view (docs/live.md) with a real client: ``demo --live`` runs the paper scenario
-through the real nodes; two WebSocket clients of our own (test/live_client.py, not the
+through the real nodes, the controller publishing its state in both forms (the labelled
+~/controller_state and, with --state-vector-topics, the eight older Vector3Stamped topics);
+two WebSocket clients of our own (test/live_client.py, not the
 Foxglove SDK) connect to it. What they see is checked against the bag the same run recorded
 (read with the ``mcap`` reader and decoded with the ROS message classes), the parameters
 are set through the app's protocol, and the server's socket is checked to be on loopback.
@@ -25,11 +27,13 @@ from mcap.reader import make_reader
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.serialization import deserialize_message
 from rosutil import LIB, new_domain, require_install, ros_env
+from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker
 
 STATE = ('task_position', 'task_reference', 'tracking_error', 'velocity_error', 'task_force',
          'weight_norms', 'robust_gains', 'barrier_margin')
 CTRL = '/ibnlf_controller'
+MESSAGE = 'controller_state'
 DURATION = 12.0
 NEW_KZ = [6.5, 5.5, 5.0]
 
@@ -90,7 +94,8 @@ def run(tmp_path_factory):
     with open(log, 'w') as f:
         proc = subprocess.Popen(
             [str(LIB / 'demo'), '--scenario', 'paper', '--duration', str(DURATION), '--out',
-             str(tmp / 'run'), '--live', '--live-port', '0', '--live-wait', '2'],
+             str(tmp / 'run'), '--live', '--live-port', '0', '--live-wait', '2',
+             '--state-vector-topics'],
             stdout=f, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     clients = []
     state = {'tmp': tmp, 'proc': proc, 'log': log, 'clients': clients}
@@ -99,7 +104,7 @@ def run(tmp_path_factory):
         state['url'] = url
         a = FoxgloveClient(url)
         clients.append(a)
-        a.wait(lambda: len(a.channels) >= len(STATE) + 7, 30.0, 'every channel advertised')
+        a.wait(lambda: len(a.channels) >= len(STATE) + 8, 30.0, 'every channel advertised')
         state['advertised'] = {c['topic']: dict(c) for c in a.channels.values()}
         state['listening'] = _listening(int(url.rsplit(':', 1)[1]))
         a.subscribe(sorted(state['advertised']))
@@ -166,6 +171,10 @@ def test_the_advertised_channels(run):
         assert (ch['encoding'], ch['schemaEncoding'], ch['schemaName']) == (
             'cdr', 'ros2msg', 'geometry_msgs/msg/Vector3Stamped')
         assert 'geometry_msgs/Vector3 vector' in ch['schema']
+    ch = adv[f'{CTRL}/{MESSAGE}']
+    assert (ch['encoding'], ch['schemaEncoding'], ch['schemaName']) == (
+        'cdr', 'ros2msg', 'sensor_msgs/msg/JointState')
+    assert 'string[] name' in ch['schema'] and 'float64[] position' in ch['schema']
     assert adv['/diagnostics']['schemaName'] == 'diagnostic_msgs/msg/DiagnosticArray'
     assert adv[f'{CTRL}/parameters_in_effect']['schemaName'] == \
         'rcl_interfaces/msg/ParameterEvent'
@@ -181,14 +190,21 @@ def test_the_advertised_channels(run):
     assert 'parameters' in a.server_info['capabilities']
 
 
+def _values(m) -> tuple:
+    return tuple(m.position) if isinstance(m, JointState) else \
+        (m.vector.x, m.vector.y, m.vector.z)
+
+
 def test_the_samples_shown_are_the_bags_samples(run):
+    """Both forms: each shown sample is a recorded one, the very bytes."""
     bag = _bag(run['tmp'] / 'run')
     a = run['clients'][0]
-    for name in STATE:
+    for name in (MESSAGE, *STATE):
         topic = f'{CTRL}/{name}'
+        cls = JointState if name == MESSAGE else Vector3Stamped
         recorded = {}
         for _, data in bag[topic]:
-            m = deserialize_message(data, Vector3Stamped)
+            m = deserialize_message(data, cls)
             recorded[_stamp(m)] = (data, m)
         shown = a.messages[topic]
         assert len(shown) >= 20, (topic, len(shown))
@@ -196,13 +212,11 @@ def test_the_samples_shown_are_the_bags_samples(run):
         stamps = [t for t, _ in shown]
         assert stamps == sorted(set(stamps)), topic
         for log_time, data in shown:
-            m = deserialize_message(data, Vector3Stamped)
+            m = deserialize_message(data, cls)
             t = _stamp(m)
             assert log_time == t                      # the app's time axis: the stamps
             assert t in recorded, f'{topic}: the sample at {t} ns is not in the bag'
-            want = recorded[t][1]
-            assert (m.vector.x, m.vector.y, m.vector.z) == (
-                want.vector.x, want.vector.y, want.vector.z), (topic, t)
+            assert _values(m) == _values(recorded[t][1]), (topic, t)
             assert data == recorded[t][0]             # the very bytes
 
 

@@ -134,10 +134,10 @@ class LateReferenceRun:
     plant starts, so nothing races the simulation."""
 
     def __init__(self, ros, tmp_path, duration=6.0, reference_after=0.2):
-        from geometry_msgs.msg import Vector3Stamped
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
         from rcl_interfaces.srv import SetParameters
         from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import JointState
         from trajectory_msgs.msg import MultiDOFJointTrajectory
 
         from ibnlf_ros.nodes.controller_node import REFERENCE_QOS
@@ -163,7 +163,7 @@ class LateReferenceRun:
             ref_pub = node.create_publisher(MultiDOFJointTrajectory,
                                             '/ibnlf_controller/reference', REFERENCE_QOS)
             spin_until(ex, lambda: node.count_subscribers(
-                '/ibnlf_controller/task_position') >= 1 and node.count_subscribers(
+                '/ibnlf_controller/controller_state') >= 1 and node.count_subscribers(
                 '/effort_controller/commands') >= 1 and ref_pub.get_subscription_count() >= 2,
                 60, 'recorder and controller')
             client = node.create_client(SetParameters, '/ibnlf_controller/set_parameters')
@@ -173,9 +173,11 @@ class LateReferenceRun:
             t, xd = [0.0], []
             node.create_subscription(Clock, '/clock', lambda m: t.__setitem__(
                 0, m.clock.sec + 1e-9 * m.clock.nanosec), 10)
-            node.create_subscription(Vector3Stamped, '/ibnlf_controller/task_reference',
-                                     lambda m: xd.append((m.vector.x, m.vector.y,
-                                                          m.vector.z)), 100)
+            # x_d from ~/controller_state: the values labelled task_reference.x, .y, .z
+            node.create_subscription(JointState, '/ibnlf_controller/controller_state',
+                                     lambda m: xd.append(tuple(
+                                         v for n, v in zip(m.name, m.position)
+                                         if n.startswith('task_reference.'))), 100)
             p.start('plant', 'plant', '--ros-args', '--params-file', PAPER, '-p', dur,
                     '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=2.0')
             spin_until(ex, lambda: t[0] >= reference_after, 120,

@@ -2,12 +2,15 @@
 holds every message of every topic, the plant's and the controller's (``lossless_outputs``), and
 reports no loss. Both ends are KEEP_ALL: the writers keep what the recorder has not acknowledged,
 and the recorder's readers reject what they cannot hold yet instead of overwriting it (with a
-KEEP_LAST 1000 reader this lost 11-98 samples per topic in about 1 run of 3 under load)."""
+KEEP_LAST 1000 reader this lost 11-98 samples per topic in about 1 run of 3 under load).
+The controller publishes its state in both forms (``state_vector_topics``): the labelled
+~/controller_state and the eight older Vector3Stamped topics, every one lossless."""
 
 import os
 import signal
 import time
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
@@ -16,7 +19,8 @@ from rosutil import Procs, plant_summary, spin_until
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 NS = '/ibnlf_controller'
 STATE_TOPICS = ('task_position', 'task_reference', 'tracking_error', 'velocity_error',
-                'task_force', 'weight_norms', 'robust_gains', 'barrier_margin')
+                'task_force', 'weight_norms', 'robust_gains', 'barrier_margin',
+                'controller_state')
 
 
 def _counts(bag):
@@ -43,7 +47,8 @@ def test_a_recorder_stopped_for_300ms_mid_run_loses_nothing_silently(ros, tmp_pa
         procs.start('reference', 'reference', '--ros-args', '--params-file', scenario,
                     '-p', 'duration:=3.0')
         procs.start('controller', 'controller', '--ros-args', '--params-file', scenario,
-                    '-p', 'state_timeout:=5.0', '-p', 'lossless_outputs:=true')
+                    '-p', 'state_timeout:=5.0', '-p', 'lossless_outputs:=true',
+                    '-p', 'state_vector_topics:=true')
         n = ros.node
         matched = []
         n.create_subscription(DiagnosticArray, '/diagnostics', lambda m: matched.extend(
@@ -86,3 +91,19 @@ def test_a_recorder_stopped_for_300ms_mid_run_loses_nothing_silently(ros, tmp_pa
     assert len(cmds) > states and cmds[-1][1] == [0.0, 0.0, 0.0], 'the last is the stop zero'
     assert all(d == [0.0, 0.0, 0.0] for _, d in cmds[states:]), cmds[states:]
     assert bag_losses(bag) == {}
+    # the same run read from either form of the state: the same arrays and metrics
+    from ibnlf_ros.analysis.analyze import analyze, load_run
+    runs = {f: load_run(bag, state_form=f) for f in ('message', 'vector3')}
+    assert [r['state_form'] for r in runs.values()] == ['message', 'vector3']
+    for k in ('t_ns', 'x', 'x_ref', 'z', 'tau', 'weight_norms', 'kc'):
+        assert np.array_equal(runs['message'][k], runs['vector3'][k]), k
+    assert runs['message']['t_ns'].size == states
+    items = {f: analyze([bag], tmp_path / f, state_form=f)['items'] for f in runs}
+    for a, b in zip(items['message'], items['vector3']):
+        assert a.keys() == b.keys()
+        for k, v in a.items():
+            if isinstance(v, (int, float, list)) and not isinstance(v, bool) and \
+                    all(isinstance(u, (int, float)) for u in np.ravel(v)):
+                assert np.allclose(v, b[k], rtol=1e-12, atol=1e-15), k   # sums regrouped
+            elif k != 'learning':
+                assert v == b[k], k

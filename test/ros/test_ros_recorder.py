@@ -355,7 +355,7 @@ class Loop:
             args += ['--params-file', str(extra)]
         p.start('controller', 'controller', *args)
         spin_until(ros.executor, lambda: ros.node.count_subscribers(
-            '/ibnlf_controller/task_position') >= 1 and ros.node.count_subscribers(
+            '/ibnlf_controller/controller_state') >= 1 and ros.node.count_subscribers(
             '/effort_controller/commands') >= 1 and ros.node.count_publishers(
             '/ibnlf_controller/reference') >= 1, 30, 'recorder and controller')
         time.sleep(1.0)
@@ -401,7 +401,7 @@ def test_gain_change_mid_run_splits_the_analysis_into_segments(ros, tmp_path):
         s0 = min(ar.deserialize(raw, c.msgtype).header.stamp.sec * 10 ** 9 +
                  ar.deserialize(raw, c.msgtype).header.stamp.nanosec
                  for c, _, raw in ar.messages([c for c in ar.connections
-                                               if c.topic.endswith('task_position')]))
+                                               if c.topic.endswith('controller_state')]))
     assert len(sets) == 2
     full = {p.name for p in sets[0].changed_parameters}
     assert {'kc', 'kz', 'kw'} <= full == {p.name for p in sets[1].changed_parameters}

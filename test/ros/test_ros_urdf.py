@@ -6,7 +6,7 @@ import subprocess
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PointStamped, Vector3Stamped
+from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -76,8 +76,11 @@ class PandaRig:
         n.create_subscription(Float64MultiArray, '/effort_controller/commands',
                               self.cmds.append, 100)
         n.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append, 100)
-        n.create_subscription(Vector3Stamped, '/ibnlf_controller/task_reference',
-                              self.refs.append, 1000)
+        # x_d of each sample: the values labelled task_reference.x, .y, .z of the state
+        n.create_subscription(JointState, '/ibnlf_controller/controller_state',
+                              lambda m: self.refs.append(np.array(
+                                  [v for k, v in zip(m.name, m.position)
+                                   if k.startswith('task_reference.')])), 1000)
         for name in ('constraint_box', 'reference_path'):
             n.create_subscription(Marker, f'/ibnlf_controller/{name}',
                                   lambda m, k=name: self.markers.__setitem__(k, m), LATCHED)
@@ -172,7 +175,7 @@ def test_urdf_from_the_topic_markers_joints_by_name_and_point_targets(panda):
     for _ in range(40):                               # 2 s in steps of 50 ms
         panda.state(dt_ns=50_000_000)
     spin_until(panda.ros.executor, lambda: len(panda.refs) >= n0 + 40, 10, 'the references')
-    xs = np.array([[r.vector.x, r.vector.y, r.vector.z] for r in panda.refs[n0:n0 + 40]])
+    xs = np.array(panda.refs[n0:n0 + 40])
     steps = np.linalg.norm(np.diff(np.vstack([x0, xs]), axis=0), axis=1)
     assert np.all(steps <= 0.1 * 0.05 + 1e-9)         # never faster than max_velocity
     assert np.allclose(xs[-1], goal, atol=1e-9)        # at rest at the goal
@@ -182,8 +185,8 @@ def test_urdf_from_the_topic_markers_joints_by_name_and_point_targets(panda):
 
     def replaced():
         panda.state()
-        last = panda.refs[-1].vector if panda.refs else None
-        return last is not None and np.allclose([last.x, last.y, last.z], x[0])
+        last = panda.refs[-1] if panda.refs else None
+        return last is not None and np.allclose(last, x[0])
     spin_until(panda.ros.executor, replaced, 10, 'the trajectory to replace the move')
     # a JointState of the wrong joint set is a fault: zero effort
     bad = panda.state(q=[0.0, 0.1, 0.2], names=['joint1', 'joint2', 'joint3'])

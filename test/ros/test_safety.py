@@ -262,7 +262,7 @@ def _loop(ros, tmp_path, duration, plant=(), controller_wall=False):
     procs.start('controller', 'controller', '--ros-args', '--params-file', PAPER, '-p',
                 'use_sim_time:=true', '-p', 'state_timeout:=0.5', '-p', 'lossless_outputs:=true')
     spin_until(ros.executor, lambda: ros.node.count_subscribers(
-        '/ibnlf_controller/task_position') >= 1, 30, 'recorder on the controller')
+        '/ibnlf_controller/controller_state') >= 1, 30, 'recorder on the controller')
     time.sleep(1.0)
     args = ['--ros-args', '--params-file', PAPER, '-p', f'duration:={duration}', '-p',
             'wait_for_subscribers:=2', '-p', 'start_delay:=2.0']

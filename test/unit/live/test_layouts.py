@@ -12,9 +12,12 @@ from repo import ROOT
 
 from ibnlf_ros.live import channels as C
 from ibnlf_ros.live import layouts as L
+from ibnlf_ros.state_layout import STATE_LABELS
 
 CTRL = '/ibnlf_controller'
+STATE = f'{CTRL}/controller_state'
 ROS_TYPES = {f'{CTRL}/{t}': 'geometry_msgs/msg/Vector3Stamped' for t in C.STATE_TOPICS}
+ROS_TYPES[STATE] = 'sensor_msgs/msg/JointState'
 ROS_TYPES.update({(t if t.startswith('/') else f'{CTRL}/{t}'): ty for t, ty in C.FORWARDED})
 BAG_TYPES = dict(ROS_TYPES, **{'/joint_states': 'sensor_msgs/msg/JointState',
                                '/effort_controller/commands': 'std_msgs/msg/Float64MultiArray'})
@@ -51,9 +54,9 @@ def _split_path(path: str, topics) -> tuple[str, list[str]]:
     return topic, [p for p in re.split(r'\.|(\[\d+\])', rest) if p]
 
 
-@pytest.mark.parametrize('name', ['live.json', 'bag.json'])
+@pytest.mark.parametrize('name', ['live.json', 'bag.json', 'bag-vector3.json'])
 def test_the_shipped_layout_is_the_generated_one(name):
-    gen = {'live.json': L.live_layout, 'bag.json': L.bag_layout}[name]()
+    gen = L.LAYOUTS[name]()
     shipped = json.loads((ROOT / 'config' / 'foxglove' / name).read_text())
     assert shipped == gen, 'regenerate: python -m ibnlf_ros.live.layouts config/foxglove'
 
@@ -66,16 +69,43 @@ def _placed(node) -> list[str]:
     return _placed(node['first']) + _placed(node['second'])
 
 
-@pytest.mark.parametrize('layout', [L.live_layout(), L.bag_layout()], ids=['live', 'bag'])
+@pytest.mark.parametrize('layout', [L.live_layout(), L.bag_layout(), L.bag_layout(True)],
+                         ids=['live', 'bag', 'bag-vector3'])
 def test_every_panel_is_placed_once(layout):
     placed = _placed(layout['layout'])
     assert sorted(placed) == sorted(layout['configById'])
     assert len(placed) == len(set(placed))
 
 
+def _state_label(path: str) -> str | None:
+    """The label of the ~/controller_state value a path plots (None: another topic)."""
+    m = re.fullmatch(re.escape(STATE) + r'\.position\[(\d+)\]', path)
+    return STATE_LABELS[int(m.group(1))] if m else None
+
+
+# what each plotted series shows: its label in the layout -> the state label it must read
+_MEANING = {'x_': 'task_position', 'x_d': 'task_reference', 'z_': 'tracking_error',
+            '|W_': 'weight_norms', 'tau_': 'task_force', 'margin_': 'barrier_margin',
+            'p_hat_': 'robust_gains'}
+
+
+def _meant(label: str) -> str:
+    key = max((k for k in _MEANING if label.startswith(k)), key=len)
+    n = int(label.rstrip('|')[-1])
+    return f'{_MEANING[key]}.{"xyz"[n - 1]}'
+
+
 def test_the_live_layout_plots_fields_of_advertised_channels():
     paths = L.plot_paths(L.live_layout())
     assert len(paths) >= 20
+    # the state comes from ~/controller_state, each series from the value its label names
+    layout = L.live_layout()
+    for cfg in layout['configById'].values():
+        for series in cfg.get('paths', []):
+            label = _state_label(series['value'])
+            if label is not None:
+                assert label == _meant(series['label']), (series['value'], series['label'])
+    assert sum(_state_label(p) is not None for _, p, _ in paths) == 21
     topics = set(ROS_TYPES) | set(JSON_SCHEMAS)
     for _, path, stamp in paths:
         assert stamp == 'receiveTime'          # the server's log times are the stamps
@@ -92,9 +122,17 @@ def test_the_live_layout_plots_fields_of_advertised_channels():
     assert cfg['RawMessages!changes']['topicPath'] == '/live/parameter_changes'
 
 
-def test_the_bag_layout_is_fig1_from_the_bags_own_topics():
-    layout = L.bag_layout()
+@pytest.mark.parametrize('vector3', [False, True], ids=['message', 'vector3'])
+def test_the_bag_layout_is_fig1_from_the_bags_own_topics(vector3):
+    layout = L.bag_layout(vector3)
     paths = L.plot_paths(layout)
+    x_topic = f'{CTRL}/task_position' if vector3 else STATE
+    for cfg in layout['configById'].values():
+        for series in cfg.get('paths', []):
+            label = _state_label(series['value'])
+            assert (label is None) == (vector3 or not series['value'].startswith(STATE))
+            if label is not None:
+                assert label == _meant(series['label'])
     panels = {pid for pid, _, _ in paths}
     assert panels == {f'Plot!fig1{k}{i}' for k in 'abcd' for i in (1, 2, 3)}
     for _, path, stamp in paths:
@@ -111,7 +149,8 @@ def test_the_bag_layout_is_fig1_from_the_bags_own_topics():
     assert f'export const output = "{L.SCRIPT_TOPIC}"' in src
     ins = re.search(r'export const inputs = \[(.*)\];', src).group(1)
     assert {s.strip(' "') for s in ins.split(',')} == {f'{CTRL}/parameters_in_effect',
-                                                        f'{CTRL}/task_position'}
+                                                        x_topic}
+    assert f'Input<"{x_topic}">["message"]["header"]' in src     # JointState has a header
     assert L.SCRIPT_TOPIC.startswith('/studio_script/')    # where Foxglove wants outputs
     # the script reads fields that ParameterEvent really has
     assert _resolve_ros('rcl_interfaces/msg/ParameterEvent', ['changed_parameters']) \
