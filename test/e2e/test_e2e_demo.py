@@ -15,6 +15,7 @@ from ibnlf_ros.analysis.analyze import load_run
 from ibnlf_ros.core.metrics import METRIC_KEYS
 from ibnlf_ros.offline.simulate import metrics_of, simulate
 from ibnlf_ros.scenario import load_scenario
+from ibnlf_ros.state_layout import STATE_LABELS, STATE_TOPICS
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 # copies of ../shared/reference-bags (rosbag2 0.26.5 test resources, Apache-2.0)
@@ -87,20 +88,30 @@ def test_two_independent_readers_agree_with_what_was_published(demo):
 
     bag = demo['out'] / 'bag'
     states = 10001                       # one state per ms from 0 to 10 s, one answer each
-    expected = {'/joint_states': states,
-                **{f'{NS}/{t}': states for t in ('task_position', 'task_reference',
-                                                 'tracking_error', 'velocity_error',
-                                                 'task_force', 'weight_norms', 'robust_gains',
-                                                 'barrier_margin')}}
+    # the state: one labelled message a sample; the eight older topics are off by default
+    expected = {'/joint_states': states, f'{NS}/controller_state': states,
+                **{f'{NS}/{t}': None for t in STATE_TOPICS}}
     with AnyReader([bag]) as r:
         counts = {c.topic: 0 for c in r.connections}
         for c, _, _raw in r.messages():
             counts[c.topic] += 1
         conn = next(c for c in r.connections if c.topic == '/joint_states')
         last = None
+        js_stamps = []
         for c, _, raw in r.messages(connections=[conn]):
             last = r.deserialize(raw, c.msgtype)
+            js_stamps.append(last.header.stamp.sec * 10 ** 9 + last.header.stamp.nanosec)
         assert list(last.name) == ['joint1', 'joint2', 'joint3'] and len(last.effort) == 3
+        # ~/controller_state by rosbags: JointState, the documented labels, the values in
+        # position, nothing else, stamped exactly with the state it answers (to the ns)
+        conn = next(c for c in r.connections if c.topic == f'{NS}/controller_state')
+        assert conn.msgtype == 'sensor_msgs/msg/JointState'
+        st = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=[conn])]
+        assert all(tuple(m.name) == STATE_LABELS and len(m.position) == 24 and
+                   len(m.velocity) == 0 and len(m.effort) == 0 for m in st)
+        assert {m.header.frame_id for m in st} == {'world'}
+        st_stamps = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for m in st]
+        assert st_stamps == js_stamps[:states] and len(set(st_stamps)) == states
         conn = next(c for c in r.connections if c.topic == '/effort_controller/commands')
         cmds = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=[conn])]
         # one answer per state (labelled with its stamp), then only zero efforts: the stop's
@@ -108,10 +119,14 @@ def test_two_independent_readers_agree_with_what_was_published(demo):
         # plant's wait for its readers' acknowledgements outlasts the demo's 5 s state_timeout
         answers = [m for m in cmds if m.layout.dim[0].label.startswith('stamp=')]
         assert len(answers) == states
+        assert [int(m.layout.dim[0].label[6:]) for m in answers] == st_stamps
         assert list(cmds[-1].data) == [0.0, 0.0, 0.0], 'the last command is the stop zero'
         assert all(list(m.data) == [0.0, 0.0, 0.0] for m in cmds[len(answers):])
     for topic, n in expected.items():
         assert counts.get(topic) == n, (topic, counts.get(topic))
+    first = dict(zip(STATE_LABELS, st[0].position))
+    assert first['tracking_error.x'] == pytest.approx(
+        first['task_position.x'] - first['task_reference.x'], abs=1e-12)
     # declared parameters go out before discovery matches the recorder (volatile QoS), so the
     # channel is what must be there; changes during a run are counted in test_ros_recorder
     assert '/parameter_events' in counts and counts.get('/rosout', 0) >= 1
@@ -128,12 +143,21 @@ def test_two_independent_readers_agree_with_what_was_published(demo):
             assert 'offered_qos_profiles' in c.metadata and 'topic_type_hash' in c.metadata
         js = next(s for s in summary.schemas.values() if s.name == 'sensor_msgs/msg/JointState')
         assert b'MSG: std_msgs/Header' in js.data            # full definition with deps
+        state_schema = next(s for s in summary.schemas.values() if any(
+            c.schema_id == s.id and c.topic == f'{NS}/controller_state'
+            for c in summary.channels.values()))
+        assert state_schema.name == 'sensor_msgs/msg/JointState'
+        mc_stamps, xs = [], []
         for _, channel, _, decoded in reader.iter_decoded_messages():
             mc[channel.topic] = mc.get(channel.topic, 0) + 1
-            if channel.topic == f'{NS}/task_position':
-                x = decoded.vector
+            if channel.topic == f'{NS}/controller_state':
+                assert tuple(decoded.name) == STATE_LABELS
+                stamp = decoded.header.stamp.sec * 10 ** 9 + decoded.header.stamp.nanosec
+                mc_stamps.append(stamp)
+                xs.append(dict(zip(decoded.name, decoded.position))['task_position.x'])
     assert mc == {t: n for t, n in counts.items() if n}
-    assert abs(x.x) < 0.25
+    assert mc_stamps == st_stamps                  # the mcap reader: the same exact stamps
+    assert max(abs(x) for x in xs) < 0.25 and xs == [m.position[0] for m in st]
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert meta['message_count'] == sum(counts.values())
     per_topic = {t['topic_metadata']['name']: t['message_count']
