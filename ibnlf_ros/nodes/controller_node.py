@@ -67,8 +67,8 @@ from .conversions import (
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPIC', 'STATE_TOPICS',
-           'STATE_LABELS', 'PARAMETERS_QOS', 'LATCHED_QOS', 'PATH_POINTS',
-           'default_weights_path']
+           'STATE_LABELS', 'state_message', 'fill_state', 'PARAMETERS_QOS', 'LATCHED_QOS',
+           'PATH_POINTS', 'default_weights_path']
 
 REFERENCE_QOS = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -83,6 +83,26 @@ PATH_POINTS = 500          # ~/reference_path: at most this many points a trajec
 # x_ref is the reference sampled, the others are row 0 of StepDiagnostics
 _STATE_FIELDS = tuple(STATE_TOPICS.values())
 _S = TransitionCallbackReturn
+
+
+def state_message(frame_id: str) -> JointState:
+    """An empty ~/controller_state: its labels (name) set once, velocity and effort empty."""
+    m = JointState()
+    m.header.frame_id = frame_id
+    m.name = list(STATE_LABELS)
+    return m
+
+
+def fill_state(m: JointState, t_ns: int, d, xd) -> list:
+    """Stamp ``m`` with t_ns [ns] and put the sample's state in ``position``, in the order of
+    STATE_LABELS: x_ref is ``xd``, the rest row 0 of StepDiagnostics ``d``. Returns the eight
+    (3,) rows, for the older Vector3Stamped topics."""
+    rows = [xd if f == 'x_ref' else getattr(d, f)[0] for f in _STATE_FIELDS]
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
+    # array('d') from the bytes: the setter takes it without a per-element check
+    m.position = array.array('d', np.concatenate(rows).astype(np.float64, copy=False).tobytes())
+    return rows
 
 
 def default_weights_path(node_name: str) -> Path:
@@ -163,9 +183,7 @@ class ControllerNode(LifecycleNode):
         # (sensor_msgs/JointState: header.stamp, name = labels, position = values)
         self.state_pub = self.create_publisher(JointState, f'~/{STATE_TOPIC}', qos,
                                                event_callbacks=quiet)
-        self._state_msg = JointState()
-        self._state_msg.header.frame_id = self.frame_id
-        self._state_msg.name = list(STATE_LABELS)
+        self._state_msg = state_message(self.frame_id)
         # the eight older Vector3Stamped topics, one a quantity, if asked for
         self.state_pubs = {}
         if values['state_vector_topics']:
@@ -638,18 +656,15 @@ class ControllerNode(LifecycleNode):
         Vector3Stamped topics if state_vector_topics. ``d`` is a StepDiagnostics (row 0 of
         x, z, omega, tau_x, weight_norms, p_hat, barrier_margin is used), ``xd`` the reference
         sampled (3,)."""
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        rows = [xd if f == 'x_ref' else getattr(d, f)[0] for f in _STATE_FIELDS]
-        values = np.concatenate(rows).astype(np.float64, copy=False)
-        m = self._state_msg                     # reused: publish serialises at once
-        m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
-        m.position = array.array('d', values.tobytes())
-        self.state_pub.publish(m)
-        for (name, pub), v in zip(self.state_pubs.items(), rows):
-            mv = self._state_msgs[name]
-            mv.header.stamp.sec, mv.header.stamp.nanosec = sec, nsec
-            mv.vector.x, mv.vector.y, mv.vector.z = v.tolist()
-            pub.publish(mv)
+        rows = fill_state(self._state_msg, t_ns, d, xd)   # reused: publish serialises at once
+        self.state_pub.publish(self._state_msg)
+        if self.state_pubs:
+            stamp = self._state_msg.header.stamp
+            for (name, pub), v in zip(self.state_pubs.items(), rows):
+                mv = self._state_msgs[name]
+                mv.header.stamp.sec, mv.header.stamp.nanosec = stamp.sec, stamp.nanosec
+                mv.vector.x, mv.vector.y, mv.vector.z = v.tolist()
+                pub.publish(mv)
 
     def _fault(self, reason: str, answered: int | None) -> None:
         """The fault action: zero (or the last) effort, marked as a fault, adaptation frozen
