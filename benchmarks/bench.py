@@ -726,12 +726,31 @@ def _cmd_cdr(stamp_ns, data):
 LONG_T0 = 1_000_000_000_000       # first stamp [ns]: every command label has 13 digits
 
 
-def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
+def _state_cdr():
+    """~/controller_state with zeros, as rosbags serialises it, and where its values start."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from ibnlf_ros.state_layout import STATE_LABELS, labels_of
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    m = T['sensor_msgs/msg/JointState'](
+        header=T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=0, nanosec=0),
+                                        frame_id='world'),
+        name=list(STATE_LABELS), position=np.zeros(len(STATE_LABELS)), velocity=np.zeros(0),
+        effort=np.zeros(0))
+    data = bytes(ts.serialize_cdr(m, 'sensor_msgs/msg/JointState'))
+    return data, labels_of(data)[3]
+
+
+def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05,
+                  form: str = 'vector3') -> int:
     """An MCAP like the recorder's of a 1 kHz run (task position, reference, weight norms,
     barrier margin, commands; a chunk every 50 ms with its message indexes; summary,
     statistics, chunk indexes), built with numpy a chunk at a time and mcap's record classes:
     a one-hour bag takes seconds, where writing 18 M messages one by one takes minutes.
-    Returns the number of messages."""
+    ``form``: the state as the four older Vector3Stamped topics the analysis reads
+    ('vector3'), or as one ~/controller_state a sample ('message'). Returns the number of
+    messages."""
     import struct
     import zlib
 
@@ -751,29 +770,48 @@ def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
     from ibnlf_ros.bag.msgdefs import msgdef
     ns = '/ibnlf_controller'
     vt, ct = 'geometry_msgs/msg/Vector3Stamped', 'std_msgs/msg/Float64MultiArray'
-    topics = [(f'{ns}/task_position', vt), (f'{ns}/task_reference', vt),
-              (f'{ns}/weight_norms', vt), (f'{ns}/barrier_margin', vt),
-              ('/effort_controller/commands', ct)]
+    jt = 'sensor_msgs/msg/JointState'
+    if form == 'message':
+        topics = [(f'{ns}/controller_state', jt), ('/effort_controller/commands', ct)]
+    else:
+        topics = [(f'{ns}/task_position', vt), (f'{ns}/task_reference', vt),
+                  (f'{ns}/weight_norms', vt), (f'{ns}/barrier_margin', vt),
+                  ('/effort_controller/commands', ct)]
     n = int(round(seconds * 1000))
     per = int(round(chunk_s * 1000))
-    # one sample's five message records: the template, and where its fields sit
+    # one sample's message records: the template, where its fields sit, and where each of
+    # the five value triples (x, x_ref, |W|, margin, tau) goes: [(offset in the data, k)]
     tmpl, fields = b'', []
+    state, state_off = _state_cdr() if form == 'message' else (None, 0)
+    vec = 0
     for cid, (_, typ) in enumerate(topics, 1):
-        data = _vec_cdr(0, 0, 0.0, 0.0, 0.0) if typ == vt else _cmd_cdr(LONG_T0, (0.0,) * 3)
+        if typ == jt:
+            data = state
+            # labels task_position 0-2, task_reference 3-5, weight_norms 15-17,
+            # barrier_margin 21-23 (state_layout.STATE_LABELS)
+            put_at = [(state_off + 8 * c, k) for k, c in enumerate((0, 3, 15, 21))]
+        elif typ == vt:
+            data = _vec_cdr(0, 0, 0.0, 0.0, 0.0)
+            put_at = [(len(data) - 24, vec)]
+            vec += 1
+        else:
+            data = _cmd_cdr(LONG_T0, (0.0,) * 3)
+            put_at = [(len(data) - 24, 4)]
         off = len(tmpl)
         tmpl += struct.pack('<BQHIQQ', 0x05, 22 + len(data), cid, 0, 0, 0) + data
-        fields.append((cid, off, off + 31, len(data)))
+        fields.append((cid, off, off + 31, len(data), typ, put_at))
     g = len(tmpl)
     tmpl = np.frombuffer(tmpl, np.uint8)
     rb = RecordBuilder()
     out = open(path, 'wb')
     out.write(MCAP0_MAGIC)
     Header(profile='ros2', library='ibnlf_ros benchmark generator').write(rb)
-    schemas = [Schema(id=1, name=vt, encoding='ros2msg', data=msgdef(vt).encode()),
+    st = jt if form == 'message' else vt
+    schemas = [Schema(id=1, name=st, encoding='ros2msg', data=msgdef(st).encode()),
                Schema(id=2, name=ct, encoding='ros2msg', data=msgdef(ct).encode())]
     qos = {'offered_qos_profiles': '', 'topic_type_hash': ''}
     channels = [Channel(id=cid, topic=t, message_encoding='cdr',
-                        schema_id=1 if typ == vt else 2, metadata=qos)
+                        schema_id=1 if typ != ct else 2, metadata=qos)
                 for cid, (t, typ) in enumerate(topics, 1)]
     for r in (*schemas, *channels):
         r.write(rb)
@@ -800,17 +838,18 @@ def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
             w = v.dtype.itemsize * (v.shape[1] if v.ndim > 1 else 1)
             a[:, col:col + w] = v.view(np.uint8).reshape(s, w)
 
-        for (cid, off, d, length), v in zip(fields, vals):
+        for _, off, d, _, typ, put_at in fields:
             put(off + 11, k + 1, '<u4')                            # sequence
             put(off + 15, log, '<u8')                              # log time
             put(off + 23, log - 200_000, '<u8')                    # publish time
-            if cid <= 4:
+            if typ != ct:
                 put(d + 4, stamp // 1_000_000_000, '<i4')
                 put(d + 8, stamp % 1_000_000_000, '<u4')
             else:
                 digits = (stamp[:, None] // 10 ** np.arange(12, -1, -1)) % 10 + 48
                 put(d + 18, digits, np.uint8)
-            put(d + length - 24, v, '<f8')
+            for at, j in put_at:
+                put(d + at, vals[j], '<f8')
         for c0 in range(0, s, per):
             sub = a[c0:c0 + per]
             lg = log[c0:c0 + per]
@@ -825,7 +864,7 @@ def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
             chunk_len = out.tell() - start
             idx_start = out.tell()
             offsets = {}
-            for cid, off, _, _ in fields:
+            for cid, off, *_ in fields:
                 pairs = np.empty((m, 2), dtype='<u8')
                 pairs[:, 0] = lg
                 pairs[:, 1] = np.arange(m) * g + off
@@ -845,12 +884,14 @@ def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
     sb = RecordBuilder()
     for opcode, recs in ((0x03, schemas), (0x04, channels),
                          (0x0B, [Statistics(
-                             message_count=n * 5, schema_count=2, channel_count=5,
+                             message_count=n * len(topics), schema_count=2,
+                             channel_count=len(topics),
                              attachment_count=0, metadata_count=0,
                              chunk_count=len(chunk_indexes),
                              message_start_time=wall0 + 300_000,
                              message_end_time=wall0 + (n - 1) * 1_000_000 + 300_000,
-                             channel_message_counts={c: n for c in range(1, 6)})]),
+                             channel_message_counts={c: n for c in range(1, len(topics) + 1)}
+                             )]),
                          (0x08, chunk_indexes)):
         g0 = sb.count
         for r in recs:
@@ -869,7 +910,7 @@ def make_long_bag(path: Path, seconds: float, chunk_s: float = 0.05) -> int:
     out.write(rb.end())
     out.write(MCAP0_MAGIC)
     out.close()
-    return n * 5
+    return n * len(topics)
 
 
 def bench_analysis(quick: bool) -> dict:
@@ -896,11 +937,27 @@ def bench_analysis(quick: bool) -> dict:
     ours = time.perf_counter() - t0
     (m, _), = run.items('long', '')
     size = bag.stat().st_size
+    # the same run with the state as one ~/controller_state a sample (2 messages a sample
+    # instead of 5): the figure to compare is samples per second
+    progress('the same run as ~/controller_state: generating, analysing')
+    bag2 = tmp / 'long-message.mcap'
+    count2 = make_long_bag(bag2, seconds, form='message')
+    t0 = time.perf_counter()
+    run2 = _read(bag2, 4.0)
+    ours2 = time.perf_counter() - t0
+    (m2, _), = run2.items('long', '')
     return {'bag_seconds': seconds, 'messages': count, 'messages_read_by_rosbags': n,
             'samples_analysed': m['samples'], 'bag_mb': size / 2 ** 20,
             'bag_generate_s': write, 'analysis_msgs_per_second': count / ours,
+            'analysis_samples_per_second': m['samples'] / ours,
             'raw_rosbags_read_msgs_per_second': n / raw, 'ratio_to_raw_read': raw / ours,
-            'target_ratio': 0.5, 'bag_path': str(bag)}
+            'target_ratio': 0.5, 'bag_path': str(bag),
+            'message_form': {'messages': count2, 'samples_analysed': m2['samples'],
+                             'bag_mb': bag2.stat().st_size / 2 ** 20,
+                             'analysis_samples_per_second': m2['samples'] / ours2,
+                             'ratio_to_vector3_form': ours / ours2,
+                             'same_metrics': m2['rms_z'] == m['rms_z'] and
+                             m2['max_abs_x_over_kc'] == m['max_abs_x_over_kc']}}
 
 
 # -- memory -----------------------------------------------------------------------------------

@@ -238,13 +238,18 @@ def bag(path: Path, out: Path, label: str) -> None:
     from ibnlf_ros.live import channels as C
     from ibnlf_ros.live.layouts import SCRIPT_TOPIC, bag_layout
     (mcap,) = sorted(Path(path).glob('*.mcap')) if Path(path).is_dir() else [Path(path)]
+    with open(mcap, 'rb') as f:              # the labelled state, or the older topics
+        vector3 = f'{CTRL}/controller_state' not in {
+            c.topic for c in make_reader(f).get_summary().channels.values()}
+    x_topic = f'{CTRL}/task_position' if vector3 else f'{CTRL}/controller_state'
     msgs: dict = {}
     kc, c = None, [0.0, 0.0, 0.0]
     sets = []
     with open(mcap, 'rb') as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
             topic = channel.topic
-            if topic not in (f'{CTRL}/task_position', f'{CTRL}/task_reference',
+            if topic not in (f'{CTRL}/controller_state',
+                             f'{CTRL}/task_position', f'{CTRL}/task_reference',
                              f'{CTRL}/tracking_error', f'{CTRL}/weight_norms',
                              '/joint_states', f'{CTRL}/parameters_in_effect',
                              f'{CTRL}/constraint_box', f'{CTRL}/reference_path'):
@@ -258,7 +263,7 @@ def bag(path: Path, out: Path, label: str) -> None:
                     if p.name == 'box_center':
                         c = list(p.value.double_array_value)
                 sets.append(m)
-            if topic == f'{CTRL}/task_position' and kc is not None:
+            if topic == x_topic and kc is not None:
                 b = C.bounds_message(0, kc, c)
                 msgs.setdefault(SCRIPT_TOPIC, []).append((message.log_time / 1e9, {
                     'header': {'stamp': {'sec': m.header.stamp.sec,
@@ -283,7 +288,8 @@ def bag(path: Path, out: Path, label: str) -> None:
         ptext.append(f'stamp {ev.stamp.sec + ev.stamp.nanosec * 1e-9:.3f} s: kc '
                      f'{list(vals["kc"].double_array_value)} kz '
                      f'{list(vals["kz"].double_array_value)}')
-    draw(bag_layout(), msgs, out, f'config/foxglove/bag.json on {label}: the paper\'s '
+    name = 'bag-vector3.json' if vector3 else 'bag.json'
+    draw(bag_layout(vector3), msgs, out, f'config/foxglove/{name} on {label}: the paper\'s '
          "Fig. 1 from the bag's own topics (drawn from the bag)",
          {'scene_entities': ents, 'text': {'RawMessages!params': '\n'.join(ptext)}})
     print(out)
