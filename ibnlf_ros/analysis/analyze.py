@@ -463,6 +463,12 @@ def state_form_of(conns, path, form: str = 'auto') -> str:
             why = (f'lacks the controller state: neither {STATE_MSG_TOPIC} ({STATE_TYPE}) nor '
                    f'the older {list(REQUIRED_TOPICS[:3])} ({VECTOR_TYPE}) with messages '
                    f'(it has {topics})')
+        elif form == 'auto' and not has_msg:
+            missing = [t for t in (CMD_TOPIC, STATE_MSG_TOPIC) if t not in types]
+            older = [t for t in REQUIRED_TOPICS[:3] if t not in types]
+            if missing and older:
+                why = (f'lacks the topics {missing} that the analysis needs (or, in bags of '
+                       f'older runs, {older} for the state; it has {topics})')
         raise BagInputError(f'{path}: {why}')
     for t in VECTOR_TOPICS.values():
         if t in types and types[t] != {VECTOR_TYPE}:
