@@ -1,9 +1,9 @@
 """Reading recorded runs back: bag checks, recovery of truncated files, fast CDR decoding.
 
-The bags are opened with ``rosbags`` (AnyReader); raw messages of the two high-rate shapes
-(Vector3Stamped, Float64MultiArray) are decoded straight from their CDR bytes, which is
-what makes a 10-minute 1 kHz bag quick to analyse. Everything else is deserialised by
-rosbags.
+The bags are opened with ``rosbags`` (AnyReader); raw messages of the high-rate shapes
+(Vector3Stamped, Float64MultiArray, and the labelled ~/controller_state JointState, decoded
+in ``ibnlf_ros.state_layout``) are decoded straight from their CDR bytes, which is what
+makes a 10-minute 1 kHz bag quick to analyse. Everything else is deserialised by rosbags.
 """
 
 from __future__ import annotations

@@ -24,7 +24,8 @@ __all__ = ['STATE_TOPICS', 'FORWARDED', 'DERIVED', 'stamp_ns_of_cdr', 'time_json
            'scene_schema', 'BOUNDS_SCHEMA', 'CHANGE_SCHEMA', 'check_rate', 'dumps',
            'point_json', 'points_json']
 
-# the controller's state topics (docs/topics.md): ~/<name>, geometry_msgs/Vector3Stamped
+# the controller's older state topics (docs/topics.md): ~/<name>, geometry_msgs/Vector3Stamped,
+# published with state_vector_topics; the state itself is ~/controller_state (state_layout.py)
 STATE_TOPICS = ('task_position', 'task_reference', 'tracking_error', 'velocity_error',
                 'task_force', 'weight_norms', 'robust_gains', 'barrier_margin')
 # forwarded topics besides the state topics: (topic relative to the controller or absolute,
