@@ -15,13 +15,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
 from ..core.reference import PointTrajectory
+from .cdr import MessageError
 
 __all__ = ['MessageError', 'stamp_ns', 'ns_to_time', 'joint_state_arrays', 'trajectory_from_msg',
            'trajectory_to_msg', 'command_msg', 'command_stamp', 'command_is_fault']
-
-
-class MessageError(ValueError):
-    """A message that cannot be used; the text says why."""
 
 
 def stamp_ns(t: Time) -> int:
