@@ -196,34 +196,222 @@ def bench_blackout(quick: bool, domain: int) -> dict:
     n = 1500 if quick else 4000
     out: dict = {}
     try:
-        e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
-                 '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0'], 'controller')
+        ctl = e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
+                       '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0'], 'controller')
         with _test_node(domain) as (node, ex):
-            for phase in ('none', 'params', 'reference', 'services', 'save', 'none_again'):
+            for phase in ('none', 'params', 'reference', 'services', 'save', 'params_1khz',
+                          'services_tight', 'reference_30s', 'none_again'):
+                rss0 = _rss_mb(ctl.pid)
                 d = None
                 if phase not in ('none', 'none_again'):
                     d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), phase,
                                  '600'], f'disturb-{phase}')
                     time.sleep(2.0)                    # let it connect and start
                 k0 = {'none': 0, 'params': 1, 'reference': 2, 'services': 3, 'save': 5,
-                      'none_again': 4}
+                      'none_again': 4, 'params_1khz': 6, 'services_tight': 7,
+                      'reference_30s': 8}
                 rtt = _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
                                    lambda k, base=k0[phase] * 10**7: _joint_state(base + k), n)
                 if d is not None:
                     os.killpg(d.pid, signal.SIGINT)
                     d.wait(15)
                 st = stats(rtt)
+                if phase.startswith('reference'):       # VmRSS of the controller process
+                    time.sleep(0.5)
+                    st['controller_rss_mb'] = {'before': rss0, 'after': _rss_mb(ctl.pid)}
+                    st['controller_rss_mb']['added'] = st['controller_rss_mb']['after'] - rss0
                 out[phase] = st
     finally:
         e.stop_all()
     # the baseline is taken before and after the disturbed phases; the worse one counts
     base = max(out['none']['max_us'], out['none_again']['max_us'])
     base99 = max(out['none']['p99_us'], out['none_again']['p99_us'])
-    for phase in ('params', 'reference', 'services', 'save'):
+    for phase in ('params', 'reference', 'services', 'save', 'params_1khz', 'services_tight',
+                  'reference_30s'):
         out[phase]['added_worst_gap_ms'] = (out[phase]['max_us'] - base) / 1e3
         out[phase]['added_p99_gap_ms'] = (out[phase]['p99_us'] - base99) / 1e3
-    out['target_added_worst_gap_ms'] = 5.0
+        out[phase]['ratio_worst_gap_to_undisturbed'] = out[phase]['max_us'] / base
+    out['target_added_worst_gap_ms'] = 5.0       # references, parameter sets every 20 ms
+    out['target_ratio_worst_gap'] = 2.0          # params_1khz, services_tight
+    out['target_rss_added_mb'] = 30.0
     return out
+
+
+# -- the reference intake, and the floors of the realtime loop ------------------------------
+
+def _paper_reference_bytes(n: int, dt: float) -> bytes:
+    """A serialized n-point reference (the paper's sinusoid, dt apart), as disturb.py sends."""
+    from rclpy.serialization import serialize_message
+
+    from ibnlf_ros.core.reference import Sinusoid
+    from ibnlf_ros.nodes.conversions import trajectory_to_msg
+    ref = Sinusoid(np.array([0.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]),
+                   np.array([0.0, -1.0, 0.0]), np.full(3, np.pi))
+    t = np.arange(n) * dt
+    return serialize_message(trajectory_to_msg(0, t, *ref.sample(t)))
+
+
+def _gil_probe(fn, reps: int) -> tuple[list, float]:
+    """Run fn reps times while a thread sleeps 1 ms in a loop (as a Python 1 kHz thread
+    would); the durations of fn and the worst wake-up gap of the thread meanwhile."""
+    import threading
+    gaps, stop = [], threading.Event()
+
+    def probe():
+        last = time.perf_counter()
+        while not stop.is_set():
+            time.sleep(0.001)
+            now = time.perf_counter()
+            gaps.append(now - last)
+            last = now
+    th = threading.Thread(target=probe, daemon=True)
+    th.start()
+    time.sleep(0.05)
+    took = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        took.append(time.perf_counter() - t0)
+        time.sleep(0.01)
+    stop.set()
+    th.join()
+    return took, max(gaps) * 1e3
+
+
+def bench_intake(quick: bool) -> dict:
+    """The controller's work per reference (no node: the same functions, in this process):
+    the raw intake (nodes/cdr.py decode, PointTrajectory, the exact box check about a
+    non-zero centre, the hand-off) beside rclpy's deserialization of the same bytes and the
+    old message path (deserialize + trajectory_from_msg), with the switch interval of the
+    controller process. ``probe_max_gap_ms``: the worst wake-up of a 1 ms sleeping thread
+    while each runs (``idle``: the same thread with nothing else running)."""
+    from rclpy.serialization import deserialize_message
+    from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+    from ibnlf_ros.core.reference import ReferenceManager
+    from ibnlf_ros.nodes.cdr import trajectory_from_cdr
+    from ibnlf_ros.nodes.controller_node import SWITCH_INTERVAL
+    from ibnlf_ros.nodes.conversions import trajectory_from_msg
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    out: dict = {'switch_interval_s': SWITCH_INTERVAL}
+    center = np.array([0.01, 0.0, 0.0])         # a centred box: peak_about shifts the copy
+    try:
+        _, idle = _gil_probe(lambda: time.sleep(0.05), 5)
+        out['idle_probe_max_gap_ms'] = idle
+        for n, dt, reps, old_reps in ((3001, 0.01, 20, 5), (100_000, 1e-3, 5, 1)):
+            if quick:
+                reps, old_reps = max(reps // 4, 2), 1
+            data = _paper_reference_bytes(n, dt)
+
+            def intake(data=data):
+                start, traj = trajectory_from_cdr(data)
+                traj.peak_about(center)
+                ReferenceManager().add(start, traj)
+            raw, raw_gap = _gil_probe(intake, reps)
+            des, des_gap = _gil_probe(
+                lambda data=data: deserialize_message(data, MultiDOFJointTrajectory), old_reps)
+            old, old_gap = _gil_probe(lambda data=data: trajectory_from_msg(
+                deserialize_message(data, MultiDOFJointTrajectory)), old_reps)
+            r, d, o = stats(raw), stats(des), stats(old)
+            out[f'points_{n}'] = {
+                'bytes': len(data), 'raw_intake': r, 'rclpy_deserialize': d,
+                'old_message_path': o, 'raw_intake_probe_max_gap_ms': raw_gap,
+                'rclpy_deserialize_probe_max_gap_ms': des_gap,
+                'old_message_path_probe_max_gap_ms': old_gap,
+                'ratio_raw_intake_to_rclpy_deserialize': r['median_us'] / d['median_us'],
+                'ratio_raw_intake_to_old_path': r['median_us'] / o['median_us']}
+    finally:
+        sys.setswitchinterval(old_switch)
+    return out
+
+
+_C_LOOP = r"""
+#define _GNU_SOURCE
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+int main(int argc, char **argv) {
+    long n = atol(argv[1]), period = 1000000, late = 0;
+    struct timespec next, now;
+    double worst = 0.0, *gap = malloc(sizeof(double) * n);
+    clock_gettime(CLOCK_MONOTONIC, &next);
+    long long prev = next.tv_sec * 1000000000LL + next.tv_nsec;
+    for (long k = 0; k < n; k++) {
+        next.tv_nsec += period;
+        if (next.tv_nsec >= 1000000000L) { next.tv_nsec -= 1000000000L; next.tv_sec++; }
+        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL);
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        long long t = now.tv_sec * 1000000000LL + now.tv_nsec;
+        long long due = next.tv_sec * 1000000000LL + next.tv_nsec;
+        if (t - due > period) late++;
+        gap[k] = (t - prev) * 1e-6;
+        if (gap[k] > worst) worst = gap[k];
+        prev = t;
+    }
+    for (long k = 0; k < n; k++) printf("%.6f\n", gap[k]);
+    fprintf(stderr, "%ld %ld %.6f\n", n, late, worst);
+    return 0;
+}
+"""
+
+
+def _c_loop_floor(seconds: float) -> dict:
+    """A C clock_nanosleep 1 kHz loop (absolute deadlines, no ROS), compiled with cc here:
+    a period whose wake-up is more than 1 ms past its deadline is late."""
+    with tempfile.TemporaryDirectory(prefix='ibnlf-floor-') as tmp:
+        src, exe = Path(tmp) / 'loop.c', Path(tmp) / 'loop'
+        src.write_text(_C_LOOP)
+        subprocess.run(['cc', '-O2', '-o', str(exe), str(src)], check=True)
+        n = int(seconds * 1000)
+        p = subprocess.run([str(exe), str(n)], capture_output=True, text=True, check=True)
+    gaps = np.array(p.stdout.split(), dtype=float)
+    _, late, worst = p.stderr.split()
+    return {'periods': n, 'late': int(late), 'missing': 0,
+            'late_or_missing_percent': 100.0 * int(late) / n,
+            'gap_median_ms': float(np.median(gaps)), 'gap_p99_ms': float(np.percentile(gaps, 99)),
+            'gap_max_ms': float(worst)}
+
+
+def _rclpy_floor(seconds: float, domain: int) -> dict:
+    """The plant-and-echo topology in bare rclpy, default executor, two processes:
+    benchmarks/floor_plant.py (a 1 kHz timer publishing JointState, counting answers as
+    sim_plant's realtime mode does) and benchmarks/echo_node.py (one Float64MultiArray per
+    JointState)."""
+    e = Env(domain)
+    try:
+        e.start([sys.executable, str(ROOT / 'benchmarks' / 'echo_node.py')], 'echo')
+        plant = e.start([sys.executable, str(ROOT / 'benchmarks' / 'floor_plant.py'),
+                         str(seconds)], 'floor-plant')
+        plant.wait(120 + 2 * seconds)
+    finally:
+        e.stop_all()
+    log = (e.tmp / 'floor-plant.log').read_text()
+    return json.loads(log.split('floor summary: ')[-1].splitlines()[0])
+
+
+def bench_floors(quick: bool, domain: int) -> dict:
+    """The realtime benchmark beside its floors, in the same run: the package's realtime
+    1 kHz closed loop (bench_realtime), a bare rclpy plant-and-echo, and a C 1 kHz loop."""
+    dur = 3.0 if quick else 10.0
+    progress('floors: C clock_nanosleep loop')
+    c = _c_loop_floor(dur)
+    progress('floors: bare rclpy plant and echo')
+    bare = _rclpy_floor(dur, domain)
+    progress('floors: the package, realtime')
+    pkg = bench_realtime(quick, domain + 1)
+    return {'duration_s': dur, 'c_clock_nanosleep_loop': c, 'bare_rclpy_plant_and_echo': bare,
+            'package_realtime': pkg,
+            'ratio_package_to_bare_rclpy_late': (pkg['late_or_missing_percent'] /
+                                                 max(bare['late_or_missing_percent'], 1e-9)),
+            'target_percent': 1.0}
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024.0
+    return float('nan')
 
 
 def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1) -> dict:
@@ -1025,15 +1213,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='benchmarks/run', description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
-                    help='core offline fast general pingpong blackout lockstep realtime '
-                    'recorder play analysis memory live (core offline fast general start no ROS '
-                    'node)')
+                    help='core offline fast general pingpong blackout intake floors lockstep '
+                    'realtime recorder play analysis memory live (core offline fast general '
+                    'intake start no ROS node)')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
     want = set(a.only or ['core', 'offline', 'fast', 'general', 'pingpong', 'blackout',
-                          'lockstep', 'realtime', 'recorder', 'play', 'analysis', 'memory',
-                          'live'])
+                          'intake', 'floors', 'lockstep', 'realtime', 'recorder', 'play',
+                          'analysis', 'memory', 'live'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
@@ -1059,6 +1247,12 @@ def main(argv=None) -> int:
     if 'blackout' in want:
         progress('blackout: worst command gap during parameter sets, references, services')
         out['blackout'] = bench_blackout(a.quick, domain + 7)
+    if 'intake' in want:
+        progress('intake: raw reference decode beside rclpy deserialization')
+        out['intake'] = bench_intake(a.quick)
+    if 'floors' in want:
+        progress('floors: realtime 1 kHz beside a C loop and bare rclpy')
+        out['floors'] = bench_floors(a.quick, domain + 10)
     if 'lockstep' in want:
         progress('lockstep closed loop')
         out['lockstep'] = bench_lockstep(a.quick, domain + 1, rate)

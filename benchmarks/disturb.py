@@ -1,11 +1,18 @@
 """What a user does to a running controller, in a loop, for the blackout benchmark:
-``disturb.py params|reference|services|save SECONDS``.
+``disturb.py MODE SECONDS``, MODE one of
 
 - params: an atomic set of kw and kz every 20 ms (what `ros2 param set` sends), alternating;
+- params_1khz: the same sets at about 1 kHz, each sent 1 ms after the last without waiting
+  for its answer (at most 20 unanswered);
 - reference: a 100,000-point reference (1 ms apart, the paper's sinusoid) every 1.5 s;
+- reference_30s: a 30 s reference of 3,001 points (10 ms apart) every 0.5 s;
 - services: reset_adaptation and freeze_adaptation(false) every 20 ms;
+- services_tight: the same two calls back to back, each as soon as the last is answered;
 - save: save_weights every 20 ms (each writes the weights file, in $ROS_HOME of the controller).
-Prints one line: how many it sent.
+
+References go out as the bytes rclpy serializes once (the same bytes on the wire as a typed
+publish, without rebuilding 100,000 message objects per send). Prints one line: how many it
+sent.
 """
 
 import sys
@@ -16,6 +23,7 @@ import rclpy
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
@@ -43,31 +51,45 @@ def main() -> int:
     node = rclpy.create_node('bench_disturb')
     sent = 0
     end = time.monotonic() + seconds
-    if mode == 'params':
+    if mode in ('params', 'params_1khz'):
         c = node.create_client(SetParametersAtomically,
                                '/ibnlf_controller/set_parameters_atomically')
         c.wait_for_service(timeout_sec=10)
+        pending = []
         while time.monotonic() < end:
             k = 1.0 + 0.1 * (sent % 2)
-            _call(node, c, SetParametersAtomically.Request(parameters=[
-                _p('kw', [100.0 * k, 10.0 * k, 10.0 * k]), _p('kz', [5.0 * k] * 3)]))
+            req = SetParametersAtomically.Request(parameters=[
+                _p('kw', [100.0 * k, 10.0 * k, 10.0 * k]), _p('kz', [5.0 * k] * 3)])
             sent += 1
-            time.sleep(0.02)
-    elif mode == 'reference':
+            if mode == 'params':
+                _call(node, c, req)
+                time.sleep(0.02)
+                continue
+            pending = [f for f in pending if not f.done()]
+            if len(pending) < 20:
+                pending.append(c.call_async(req))
+            next_at = time.monotonic() + 0.001
+            while time.monotonic() < next_at:
+                rclpy.spin_once(node, timeout_sec=max(next_at - time.monotonic(), 0.0))
+        for f in pending:
+            c.remove_pending_request(f)
+    elif mode in ('reference', 'reference_30s'):
         qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
         pub = node.create_publisher(MultiDOFJointTrajectory, '/ibnlf_controller/reference', qos)
         ref = Sinusoid(np.array([0.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]),
                        np.array([0.0, -1.0, 0.0]), np.full(3, np.pi))
-        t = np.arange(100_000) * 1e-3
-        msg = trajectory_to_msg(0, t, *ref.sample(t))
+        n, dt, every = (100_000, 1e-3, 1.5) if mode == 'reference' else (3001, 0.01, 0.5)
+        t = np.arange(n) * dt
+        data = serialize_message(trajectory_to_msg(0, t, *ref.sample(t)))
         while pub.get_subscription_count() < 1:
             rclpy.spin_once(node, timeout_sec=0.05)
         while time.monotonic() < end:
-            pub.publish(msg)
+            pub.publish(data)
             sent += 1
-            rclpy.spin_once(node, timeout_sec=1.5)
-    elif mode == 'services':
+            rclpy.spin_once(node, timeout_sec=every)
+    elif mode in ('services', 'services_tight'):
+        pause = 0.02 if mode == 'services' else 0.0
         r = node.create_client(Trigger, '/ibnlf_controller/reset_adaptation')
         f = node.create_client(SetBool, '/ibnlf_controller/freeze_adaptation')
         r.wait_for_service(timeout_sec=10)
@@ -76,7 +98,8 @@ def main() -> int:
             _call(node, r, Trigger.Request())
             _call(node, f, SetBool.Request(data=False))
             sent += 2
-            time.sleep(0.02)
+            if pause:
+                time.sleep(pause)
     elif mode == 'save':
         c = node.create_client(Trigger, '/ibnlf_controller/save_weights')
         c.wait_for_service(timeout_sec=10)
@@ -84,6 +107,9 @@ def main() -> int:
             _call(node, c, Trigger.Request())
             sent += 1
             time.sleep(0.02)
+    else:
+        print(f'disturb: unknown mode {mode!r}', file=sys.stderr)
+        return 2
     print(f'disturb {mode}: sent {sent}', flush=True)
     node.destroy_node()
     rclpy.try_shutdown()

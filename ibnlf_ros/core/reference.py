@@ -105,9 +105,22 @@ class PointTrajectory:
                                       f'x duration or acceleration x duration^2 beyond the range '
                                       f'of a double; expected velocities, accelerations and '
                                       f'durations of a physical motion')
-            self._h = h[:, 0]
-            self._h_list = self._h.tolist()
-            self._t_list = t.tolist()
+            self._h = np.ascontiguousarray(h[:, 0])
+            # the scalar sample reads single floats: memoryviews give Python floats without
+            # a list of K float objects (a 100,000-point tolist holds the GIL for ms, and its
+            # objects stay in the interpreter's arenas after the trajectory is gone)
+            self._h_list = memoryview(self._h)
+            self._t_list = memoryview(np.ascontiguousarray(t))
+
+    def __getstate__(self) -> dict:
+        # memoryviews do not pickle or copy: rebuilt from the arrays
+        return {k: v for k, v in self.__dict__.items() if k not in ('_t_list', '_h_list')}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if '_h' in state:
+            self._h_list = memoryview(self._h)
+            self._t_list = memoryview(np.ascontiguousarray(self.t))
 
     @property
     def end_time(self) -> float:

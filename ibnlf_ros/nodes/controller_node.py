@@ -55,12 +55,12 @@ from ..params.controller import (
     weights_identity,
 )
 from ..params.ros import declare_schema, install_validator, read_schema
+from .cdr import trajectory_from_cdr
 from .conversions import (
     MessageError,
     command_msg,
     joint_state_arrays,
     stamp_ns,
-    trajectory_from_msg,
 )
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 
@@ -174,8 +174,10 @@ class ControllerNode(LifecycleNode):
         install_validator(self, CONTROLLER_SCHEMA, extra=self._state_checks)
         self.add_post_set_parameters_callback(self._on_params_set)
         self.loop.subscribe(JointState, '/joint_states', self._on_state, 10)
+        # raw: the bytes, decoded with numpy (nodes/cdr.py); rclpy's own conversion of a long
+        # trajectory holds the GIL, and with it the 1 kHz sample, for tens of ms (issue 19)
         self.create_subscription(MultiDOFJointTrajectory, '~/reference', self._on_reference,
-                                 REFERENCE_QOS)
+                                 REFERENCE_QOS, raw=True)
         self.create_subscription(PointStamped, '~/target', self._on_target, 10)
         if self._wait_description:
             self.create_subscription(String, '/robot_description', self._on_description,
@@ -468,9 +470,11 @@ class ControllerNode(LifecycleNode):
                            f'{v["max_acceleration"]:g} m/s^2)', True))
 
     # -- reference (executor thread) --------------------------------------------------------
-    def _on_reference(self, msg: MultiDOFJointTrajectory) -> None:
+    def _on_reference(self, data: bytes) -> None:
+        """~/reference, serialized: decoded without message objects (``trajectory_from_cdr``,
+        the results and refusals of ``trajectory_from_msg``), checked exactly, handed over."""
         try:
-            start, traj = trajectory_from_msg(msg)
+            start, traj = trajectory_from_cdr(data)
             # exact, once per trajectory (about the box centre)
             peak = np.asarray(traj.peak_about(self._center), dtype=float)
         except (MessageError, ValueError) as exc:
@@ -696,7 +700,33 @@ class ControllerNode(LifecycleNode):
             self._window = (OK, 'running')
 
 
+# The interpreter switches threads every SWITCH_INTERVAL s when both want to run (Python's
+# default: 5 ms). The executor thread's Python work (validation, a reference's general decode
+# path, diagnostics) then delays a sample by at most this; the cost is more frequent switches
+# while both threads run, measured in docs/performance.md (benchmarks/run --only blackout).
+SWITCH_INTERVAL = 0.0005
+# glibc raises its mmap threshold to the size of each large block freed, up to 32 MB, so that
+# after one 100,000-point reference every later array of that size comes from the heap and
+# stays in the RSS when freed. A fixed threshold (the default's 128 KiB) keeps large arrays in
+# their own mappings, returned to the system when the trajectory is gone.
+_M_MMAP_THRESHOLD = -3
+
+
+def tune_process() -> None:
+    """The controller process's interpreter and allocator settings (see above)."""
+    import ctypes
+    import ctypes.util
+    import sys
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
+        libc.mallopt(_M_MMAP_THRESHOLD, 128 * 1024)
+    except (OSError, AttributeError):      # not glibc: its defaults stay
+        pass
+
+
 def main(args=None) -> int:
+    tune_process()
     return run_node(lambda ex: ControllerNode(ex), args, prog='ibnlf_controller')
 
 

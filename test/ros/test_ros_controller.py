@@ -238,3 +238,31 @@ def test_the_law_parameter_runs_a_baseline_through_the_node(ros, tmp_path, law):
         assert not res.results[0].successful and 'read-only' in res.results[0].reason
     finally:
         rig.procs.stop_all()
+
+
+def test_raw_intake_takes_a_long_reference_and_refuses_malformed_bytes(rig):
+    """~/reference is taken serialized and decoded with numpy (nodes/cdr.py): a 3,001-point
+    reference is accepted and in force; bytes that are no trajectory (truncated, or a point
+    count beyond the message) are refused with the byte and the reason on /diagnostics, and
+    the previous reference stays in force."""
+    from rclpy.serialization import serialize_message
+    rig.send_reference()
+    freeze(rig)
+    at_setpoint = rig.state()
+    t = np.arange(3001) * 0.01
+    x = np.tile([0.2, 0.6, 0.8], (3001, 1))        # held at another point for 30 s
+    data = serialize_message(trajectory_to_msg(0, t, x, 0 * x, 0 * x))
+    rig.ref_pub.publish(data)                      # the bytes, as a recorder would replay them
+    spin_until(rig.ros.executor, lambda: any(
+        'reference accepted: 3001 points over 30 s' in m for m in rig.diag_messages()), 30,
+        'the 3,001-point reference to be accepted')
+    held = rig.state()
+    assert not np.allclose(held, at_setpoint, rtol=1e-6)
+    huge_count = data[:48] + (2**32 - 1).to_bytes(4, 'little') + data[52:]  # K at 48
+    for bad, reason in ((data[:len(data) // 2], 'points[1500].'),
+                        (huge_count, 'points declares 4294967295 elements')):
+        rig.ref_pub.publish(bad)
+        spin_until(rig.ros.executor, lambda r=reason: any(
+            'malformed CDR at byte' in m and r in m and 'previous one kept' in m
+            for m in rig.diag_messages(DiagnosticStatus.WARN)), 30, f'the refusal ({reason})')
+        assert np.array_equal(rig.state(), held)
