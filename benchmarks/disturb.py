@@ -46,7 +46,13 @@ def _call(node, client, req, timeout=2.0):
 
 
 def main() -> int:
-    mode, seconds = sys.argv[1], float(sys.argv[2])
+    try:
+        return _run(sys.argv[1], float(sys.argv[2]))
+    except KeyboardInterrupt:           # the benchmark ends a phase with SIGINT
+        return 0
+
+
+def _run(mode: str, seconds: float) -> int:
     rclpy.init()
     node = rclpy.create_node('bench_disturb')
     sent = 0
@@ -74,8 +80,10 @@ def main() -> int:
         for f in pending:
             c.remove_pending_request(f)
     elif mode in ('reference', 'reference_30s'):
-        qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+        # transient local, as the controller's subscription asks: a volatile writer does not
+        # match it (until 2026-12-22 this phase sent nothing: the QoS were incompatible)
+        qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
         pub = node.create_publisher(MultiDOFJointTrajectory, '/ibnlf_controller/reference', qos)
         ref = Sinusoid(np.array([0.2, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]),
                        np.array([0.0, -1.0, 0.0]), np.full(3, np.pi))
