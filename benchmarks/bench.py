@@ -208,7 +208,7 @@ def bench_blackout(quick: bool, domain: int) -> dict:
                                  '600'], f'disturb-{phase}')
                     time.sleep(2.0)                    # let it connect and start
                 k0 = {'none': 0, 'params': 1, 'reference': 2, 'services': 3, 'save': 5,
-                      'none_again': 4, 'params_1khz': 6, 'services_tight': 7,
+                      'none_again': 9, 'params_1khz': 6, 'services_tight': 7,
                       'reference_30s': 8}
                 rtt = _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
                                    lambda k, base=k0[phase] * 10**7: _joint_state(base + k), n)
@@ -217,6 +217,11 @@ def bench_blackout(quick: bool, domain: int) -> dict:
                     d.wait(15)
                 st = stats(rtt)
                 if phase.startswith('reference'):       # VmRSS of the controller process
+                    # after a few more samples: the one after a hand-off drops the replaced
+                    # trajectory (until then both are held)
+                    _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
+                                 lambda k, base=k0[phase] * 10**7: _joint_state(base + 5 * 10**6
+                                                                              + k), 10)
                     time.sleep(0.5)
                     st['controller_rss_mb'] = {'before': rss0, 'after': _rss_mb(ctl.pid)}
                     st['controller_rss_mb']['added'] = st['controller_rss_mb']['after'] - rss0
