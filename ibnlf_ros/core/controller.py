@@ -187,13 +187,15 @@ class AdaptiveState:
         self.batch = batch
         # l, the length of S: nn.nodes for the RBF basis; the law's basis size otherwise
         self.features = params.nn.nodes if features is None else int(features)
+        # a per-axis basis (nn.regressor_axes: per_axis) gives each axis its own S_i: S (N, 3, l)
+        self.per_axis = False
         self.reset()
 
     def reset(self) -> None:
         p, n, l_ = self.params, self.batch, self.features
         self.W = np.full((n, 3, l_), float(p.weight_initial))
         self.p_hat = np.tile(p.p_hat_initial, (n, 1))
-        self.S = np.zeros((n, l_))              # S(Z) at the previous sample
+        self.S = np.zeros((n, 3, l_) if self.per_axis else (n, l_))   # S at the previous sample
         self.omega = np.zeros((n, 3))           # omega at the previous sample
         self.dp = np.zeros_like(self.p_hat)     # p_hat_dot at the previous sample (23)
         self.active = np.zeros(n, dtype=bool)   # adapt at the next step?
@@ -201,8 +203,8 @@ class AdaptiveState:
     def pending_dW(self) -> np.ndarray:
         """W_dot of (22) that the next step will integrate (zero where inactive)."""
         p = self.params
-        dW = -p.gamma[:, None] * (self.omega[:, :, None] * self.S[:, None, :]
-                                  + p.sigma[:, None] * self.W)
+        S = self.S if self.S.ndim == 3 else self.S[:, None, :]
+        dW = -p.gamma[:, None] * (self.omega[:, :, None] * S + p.sigma[:, None] * self.W)
         return np.where(self.active[:, None, None], dW, 0.0)
 
 
@@ -248,12 +250,19 @@ class IblfController:
         self._rrp = getattr(kin, 'guards', None) == 'rrp'
         self._revolute = np.asarray(kin.revolute, dtype=bool)
         self._set(params)
-        self.state = AdaptiveState(params, batch, self.rbf.size)
+        self.state = self._new_state(params)
         self.frozen = False
+
+    def _new_state(self, params: ControllerParams) -> AdaptiveState:
+        st = AdaptiveState(params, self.batch, self.rbf.size)
+        if getattr(self.rbf, 'per_axis', False):
+            st.per_axis = True
+            st.reset()
+        return st
 
     def _set(self, params: ControllerParams) -> None:
         self.params = params
-        self.rbf = make_basis(params.nn, self.n_joints)     # RBF or structured (issue 18)
+        self.rbf = make_basis(params.nn, self.n_joints, self.kinematics)  # any nn.basis
         self._lists(params)
 
     def _check_joints(self, params: ControllerParams) -> None:
@@ -296,7 +305,7 @@ class IblfController:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
         if params.nn != self.params.nn:
             self._set(params)
-            self.state = AdaptiveState(params, self.batch, self.rbf.size)
+            self.state = self._new_state(params)
         else:
             self.params = params
             self.state.params = params
@@ -337,15 +346,19 @@ class IblfController:
                 hg = [h * g for g in self._gamma_list]
                 W0 = st.W[0]
                 W0 *= np.array([[1.0 - a * s] for a, s in zip(hg, self._sigma_list)])
-                W0 -= np.multiply.outer([a * o for a, o in zip(hg, st.omega[0].tolist())],
-                                        st.S[0])
+                hw = [a * o for a, o in zip(hg, st.omega[0].tolist())]
+                if st.per_axis:         # S_i per axis: W_i -= h Gamma_i omega_i S_i
+                    W0 -= np.array(hw)[:, None] * st.S[0]
+                else:
+                    W0 -= np.multiply.outer(hw, st.S[0])
                 st.p_hat[0] = [max(v + h * d, 0.0) for v, d in zip(            # (23), >= 0
                     st.p_hat[0].tolist(), st.dp[0].tolist())]
             else:
                 a = st.active[:, None]
                 hg = np.where(a, h * p.gamma, 0.0)                                # (N, 3)
                 st.W *= (1.0 - hg * p.sigma)[:, :, None]
-                st.W -= (hg * st.omega)[:, :, None] * st.S[:, None, :]
+                st.W -= (hg * st.omega)[:, :, None] * (st.S if st.per_axis
+                                                        else st.S[:, None, :])
                 st.p_hat += np.where(a, h * st.dp, 0.0)                           # (23)
                 np.maximum(st.p_hat, 0.0, out=st.p_hat)  # p_hat estimates a bound: keep >= 0
 
@@ -382,7 +395,10 @@ class IblfController:
             alpha, dalpha, phi = iblf.axis_terms(xs, dx, xdr, dxd, ddxd, kc, p.kz)   # (13), (18)
             omega = dx - alpha                                                       # (5)
             Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
-        S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)                   # (N, l)
+        if getattr(self.rbf, 'needs_q', False):     # the regressor basis: J^-T Y(q, dq, ...)
+            S = self.rbf(Z, dq, q, J)
+        else:
+            S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)               # (N, l)
         # (20) tau_x = -K_w omega - phi + W^T S - p_hat * tanh(omega / delta)
         if self.batch == 1:
             twl = [math.tanh(o / d) for o, d in zip(oml, self._delta_list)]
@@ -518,7 +534,10 @@ def _dot(a, b) -> float:
 
 
 def _w_dot_s(W: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """W^T S per axis (N, 3) for W (N, 3, l), S (N, l); one robot: one BLAS product."""
+    """W^T S per axis (N, 3) for W (N, 3, l), S (N, l) (or W_i^T S_i for a per-axis S
+    (N, 3, l)); one robot: one BLAS product."""
+    if S.ndim == 3:
+        return np.einsum('nil,nil->ni', W, S)
     if W.shape[0] == 1:
         return np.dot(W[0], S[0])[None]
     return (W @ S[:, :, None])[:, :, 0]

@@ -39,7 +39,7 @@ __all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'BASES', 'N_INPUTS
 
 N_INPUTS = 12
 LAYOUTS = ('literal', 'grid', 'halton', 'random')
-BASES = ('rbf', 'structured')
+BASES = ('rbf', 'structured', 'regressor', 'regressor_axes')
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 
@@ -124,6 +124,12 @@ class RBFParams:
         """l, the length of S: ``nodes`` (rbf), or lattice nodes x (16 + n_joints)."""
         if self.basis == 'rbf':
             return self.nodes
+        if self.basis == 'regressor':
+            from .regressor import REGRESSOR_FACTORS
+            return len(REGRESSOR_FACTORS)
+        if self.basis == 'regressor_axes':
+            from .regressor import AXIS_FACTORS
+            return len(AXIS_FACTORS)
         from .structured import FACTORS
         return int(np.prod(self.lattice)) * (len(FACTORS) + int(n_joints))
 
@@ -219,10 +225,16 @@ class RBFNetwork:
         return np.exp(-np.maximum(d2, 0.0))
 
 
-def make_basis(params: RBFParams, n_joints: int = 3):
+def make_basis(params: RBFParams, n_joints: int = 3, kinematics=None):
     """The basis ``params.basis`` names: ``RBFNetwork`` or ``StructuredBasis``. Either is
     called as S(Z, dq) -> (..., l), l = ``size`` = ``params.feature_count(n_joints)``."""
     if params.basis == 'rbf':
         return RBFNetwork(params)
+    if params.basis == 'regressor':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics)
+    if params.basis == 'regressor_axes':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics, per_axis=True)
     from .structured import StructuredBasis
     return StructuredBasis(params, n_joints)

@@ -1,0 +1,133 @@
+"""A rigid-body regressor basis for the RRP arm: weights that are properties of the arm (issue 18).
+
+The NN of the paper stands in for F*(Z) = M_x alpha_dot + C_x alpha + G_x + F_x ((D2) of
+docs/derivations.md). The lattice basis (``ibnlf_ros.core.structured``) learns it node by node,
+so what a run learns is a fit along the path it visited. Rigid-body dynamics are linear in a
+few constant parameters: with the reference joint velocity and acceleration
+
+    dq_r = J^-1 alpha,    ddq_r = J^-1 (alpha_dot - J_dot dq_r),    (J_dot from q and dq)
+
+the task-space force is F* = J^-T (M ddq_r + C dq_r + G + F(dq)) = J^-T Y(q, dq, dq_r, ddq_r) theta
+with a constant theta. For the RRP chain (docs/derivations.md, "The RRP plant"), whose prismatic
+link carries its mass at the tip (M = m3 J^T J + diag(i1, i2, i3), gravity along -x1), that is
+((R1)-(R3) of docs/derivations.md)
+
+    F* = m3 (alpha_dot + g e1) + J^-T [i_k ddq_r,k]_k + J^-T [f_v,k dq_k]_k
+         + J^-T [f_c,k tanh(dq_k / eps_c)]_k:
+
+a point mass at the tip has M_x = m3 I and, with the factorisation C = m3 J^T J_dot, C_x = 0;
+the joint-space inertias i_k, viscous and Coulomb friction per joint enter through J^-T. So
+
+    S = [alpha_dot / a_s (3), 1 (1), vec(J^-T diag(ddq_r)) / a_s (9), vec(J^-T diag(dq)) / v_s (9),
+         vec(J^-T diag(tanh(dq / eps_f))) (9)]   (l = 31)
+
+serves every axis, each axis i with its own weights: the ideal W*_i picks the entries of row i
+(m3 a_s on alpha_dot_i, m3 g on 1 for i = 1, i_k a_s on (J^-T)_ik ddq_r,k, f_v,k v_s, f_c,k)
+and is a constant, the same on every path. The controller knows J (the kinematics), not theta.
+``factor_limit`` > 0 clips every entry to +-limit (0: no clip), so S is bounded for any state.
+
+Only the RRP arm (``RRPKinematics``): J_dot is its analytic derivative; another model is refused.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ParameterError
+
+__all__ = ['RegressorBasis', 'REGRESSOR_FACTORS', 'AXIS_FACTORS', 'rrp_jacobian_dot']
+
+REGRESSOR_FACTORS = (
+    *(f'dalpha{j}' for j in (1, 2, 3)), '1',
+    *(f'Jit{j}{k}*ddqr{k}' for j in (1, 2, 3) for k in (1, 2, 3)),
+    *(f'Jit{j}{k}*dq{k}' for j in (1, 2, 3) for k in (1, 2, 3)),
+    *(f'Jit{j}{k}*tanh(dq{k})' for j in (1, 2, 3) for k in (1, 2, 3)))
+
+# per axis i (nn.basis regressor_axes): row i of the above, S_i (11,)
+AXIS_FACTORS = ('dalpha_i', '1', *(f'Jit_i{k}*ddqr{k}' for k in (1, 2, 3)),
+                *(f'Jit_i{k}*dq{k}' for k in (1, 2, 3)),
+                *(f'Jit_i{k}*tanh(dq{k})' for k in (1, 2, 3)))
+
+
+def rrp_jacobian_dot(q: np.ndarray, dq: np.ndarray, l1: float) -> np.ndarray:
+    """J_dot = sum_k dJ/dq_k dq_k of ``RRPKinematics.jacobian``: (..., 3, 3)."""
+    q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
+    d1, d2, d3 = dq[..., 0], dq[..., 1], dq[..., 2]
+    s, c = np.sin(q2), np.cos(q2)
+    s1, c1 = np.sin(q1), np.cos(q1)
+    Jd = np.empty(q.shape[:-1] + (3, 3))
+    Jd[..., 0, 0] = 0.0
+    Jd[..., 0, 1] = -d3 * s - q3 * c * d2
+    Jd[..., 0, 2] = -s * d2
+    Jd[..., 1, 0] = -l1 * c1 * d1 - d3 * s * c1 - q3 * c * c1 * d2 + q3 * s * s1 * d1
+    Jd[..., 1, 1] = -d3 * c * s1 + q3 * s * s1 * d2 - q3 * c * c1 * d1
+    Jd[..., 1, 2] = -c * s1 * d2 - s * c1 * d1
+    Jd[..., 2, 0] = -l1 * s1 * d1 - d3 * s * s1 - q3 * c * s1 * d2 - q3 * s * c1 * d1
+    Jd[..., 2, 1] = d3 * c * c1 - q3 * s * c1 * d2 - q3 * c * s1 * d1
+    Jd[..., 2, 2] = c * c1 * d2 - s * s1 * d1
+    return Jd
+
+
+class RegressorBasis:
+    """S(Z, dq, q, J) (..., 31) for Z (..., 12) = [x, dx, alpha, dalpha] (module docstring)."""
+
+    needs_dq = True
+    needs_q = True
+
+    def __init__(self, params, n_joints: int = 3, kinematics=None,
+                 per_axis: bool = False) -> None:
+        if int(n_joints) != 3 or (kinematics is not None
+                                  and getattr(kinematics, 'guards', None) != 'rrp'):
+            raise ParameterError(f'nn.basis regressor is derived for the RRP arm (3 joints), '
+                                 f'got a model with {n_joints} joints '
+                                 f'({type(kinematics).__name__})')
+        self.params = params
+        self.n_joints = 3
+        self.l1 = float(getattr(kinematics, 'l1', 0.3))
+        self.per_axis = bool(per_axis)
+        self.factors = len(AXIS_FACTORS if self.per_axis else REGRESSOR_FACTORS)
+        self.size = self.factors
+        self._inv_a = 1.0 / params.acceleration_scale
+        self._inv_v = 1.0 / params.velocity_scale
+        self._inv_f = 1.0 / params.friction_width
+        self._limit = params.factor_limit
+
+    @property
+    def nodes(self) -> int:
+        return self.size
+
+    def parts(self, Z, dq, q, J):
+        """(J^-T (..., 3, 3), dq_r, ddq_r (..., 3)) of the module docstring."""
+        alpha, dalpha = Z[..., 6:9], Z[..., 9:12]
+        dq_r = np.linalg.solve(J, alpha[..., None])[..., 0]
+        Jd = rrp_jacobian_dot(q, dq, self.l1)
+        ddq_r = np.linalg.solve(J, (dalpha - (Jd @ dq_r[..., None])[..., 0])[..., None])[..., 0]
+        Jit = np.linalg.inv(np.swapaxes(J, -1, -2))
+        return Jit, dq_r, ddq_r
+
+    def __call__(self, Z, dq=None, q=None, J=None) -> np.ndarray:
+        if dq is None or q is None or J is None:
+            raise ValueError('the regressor basis needs dq, q and J (the joint state and the '
+                             'Jacobian)')
+        Z = np.asarray(Z, dtype=float)
+        dq = np.broadcast_to(np.asarray(dq, dtype=float), Z.shape[:-1] + (3,))
+        q = np.broadcast_to(np.asarray(q, dtype=float), Z.shape[:-1] + (3,))
+        J = np.broadcast_to(np.asarray(J, dtype=float), Z.shape[:-1] + (3, 3))
+        Jit, _, ddq_r = self.parts(Z, dq, q, J)
+        lead = Z.shape[:-1]
+        if self.per_axis:              # S_i = row i: (..., 3, 11)
+            S = np.concatenate([
+                Z[..., 9:12, None] * self._inv_a, np.ones(lead + (3, 1)),
+                Jit * ddq_r[..., None, :] * self._inv_a, Jit * dq[..., None, :] * self._inv_v,
+                Jit * np.tanh(dq * self._inv_f)[..., None, :]], axis=-1)
+            if self._limit > 0.0:
+                np.clip(S, -self._limit, self._limit, out=S)
+            return S
+        S = np.concatenate([
+            Z[..., 9:12] * self._inv_a, np.ones(lead + (1,)),
+            (Jit * ddq_r[..., None, :]).reshape(lead + (9,)) * self._inv_a,
+            (Jit * dq[..., None, :]).reshape(lead + (9,)) * self._inv_v,
+            (Jit * np.tanh(dq * self._inv_f)[..., None, :]).reshape(lead + (9,))], axis=-1)
+        if self._limit > 0.0:
+            np.clip(S, -self._limit, self._limit, out=S)
+        return S
