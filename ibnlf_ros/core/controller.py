@@ -189,6 +189,9 @@ class AdaptiveState:
         self.features = params.nn.nodes if features is None else int(features)
         # a per-axis basis (nn.regressor_axes: per_axis) gives each axis its own S_i: S (N, 3, l)
         self.per_axis = False
+        # ... and with one parameter vector theta for every axis (nn.basis regressor_shared):
+        # every row of W is theta, each axis's S_i omega_i drives it: W_i -= h Gamma sum_j
+        self.shared = False
         self.reset()
 
     def reset(self) -> None:
@@ -204,7 +207,10 @@ class AdaptiveState:
         """W_dot of (22) that the next step will integrate (zero where inactive)."""
         p = self.params
         S = self.S if self.S.ndim == 3 else self.S[:, None, :]
-        dW = -p.gamma[:, None] * (self.omega[:, :, None] * S + p.sigma[:, None] * self.W)
+        g = self.omega[:, :, None] * S
+        if self.shared:
+            g = np.broadcast_to(g.sum(axis=1, keepdims=True), g.shape)
+        dW = -p.gamma[:, None] * (g + p.sigma[:, None] * self.W)
         return np.where(self.active[:, None, None], dW, 0.0)
 
 
@@ -257,6 +263,13 @@ class IblfController:
         st = AdaptiveState(params, self.batch, self.rbf.size)
         if getattr(self.rbf, 'per_axis', False):
             st.per_axis = True
+            st.shared = bool(getattr(self.rbf, 'shared', False))
+            if st.shared and not (np.all(params.gamma == params.gamma[0])
+                                  and np.all(params.sigma == params.sigma[0])):
+                raise ParameterError(f'nn.basis {params.nn.basis} adapts one parameter vector '
+                                     f'for every axis: gamma and sigma must be the same on '
+                                     f'all three, got gamma {params.gamma.tolist()}, sigma '
+                                     f'{params.sigma.tolist()}')
             st.reset()
         return st
 
@@ -347,7 +360,9 @@ class IblfController:
                 W0 = st.W[0]
                 W0 *= np.array([[1.0 - a * s] for a, s in zip(hg, self._sigma_list)])
                 hw = [a * o for a, o in zip(hg, st.omega[0].tolist())]
-                if st.per_axis:         # S_i per axis: W_i -= h Gamma_i omega_i S_i
+                if st.shared:           # one theta: W_i -= h Gamma sum_j omega_j S_j
+                    W0 -= np.multiply.outer(hg, np.dot(st.omega[0], st.S[0]))
+                elif st.per_axis:       # S_i per axis: W_i -= h Gamma_i omega_i S_i
                     W0 -= np.array(hw)[:, None] * st.S[0]
                 else:
                     W0 -= np.multiply.outer(hw, st.S[0])
@@ -357,8 +372,11 @@ class IblfController:
                 a = st.active[:, None]
                 hg = np.where(a, h * p.gamma, 0.0)                                # (N, 3)
                 st.W *= (1.0 - hg * p.sigma)[:, :, None]
-                st.W -= (hg * st.omega)[:, :, None] * (st.S if st.per_axis
-                                                        else st.S[:, None, :])
+                if st.shared:
+                    st.W -= hg[:, :, None] * np.einsum('ni,nil->nl', st.omega, st.S)[:, None]
+                else:
+                    st.W -= (hg * st.omega)[:, :, None] * (st.S if st.per_axis
+                                                            else st.S[:, None, :])
                 st.p_hat += np.where(a, h * st.dp, 0.0)                           # (23)
                 np.maximum(st.p_hat, 0.0, out=st.p_hat)  # p_hat estimates a bound: keep >= 0
 

@@ -39,7 +39,7 @@ __all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'BASES', 'N_INPUTS
 
 N_INPUTS = 12
 LAYOUTS = ('literal', 'grid', 'halton', 'random')
-BASES = ('rbf', 'structured', 'regressor', 'regressor_axes')
+BASES = ('rbf', 'structured', 'regressor', 'regressor_axes', 'regressor_shared')
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 
@@ -130,6 +130,9 @@ class RBFParams:
         if self.basis == 'regressor_axes':
             from .regressor import AXIS_FACTORS
             return len(AXIS_FACTORS)
+        if self.basis == 'regressor_shared':
+            from .regressor import SHARED_FACTORS
+            return len(SHARED_FACTORS)
         from .structured import FACTORS
         return int(np.prod(self.lattice)) * (len(FACTORS) + int(n_joints))
 
@@ -236,5 +239,8 @@ def make_basis(params: RBFParams, n_joints: int = 3, kinematics=None):
     if params.basis == 'regressor_axes':
         from .regressor import RegressorBasis
         return RegressorBasis(params, n_joints, kinematics, per_axis=True)
+    if params.basis == 'regressor_shared':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics, shared=True)
     from .structured import StructuredBasis
     return StructuredBasis(params, n_joints)

@@ -35,7 +35,8 @@ import numpy as np
 
 from .errors import ParameterError
 
-__all__ = ['RegressorBasis', 'REGRESSOR_FACTORS', 'AXIS_FACTORS', 'rrp_jacobian_dot']
+__all__ = ['RegressorBasis', 'REGRESSOR_FACTORS', 'AXIS_FACTORS', 'SHARED_FACTORS',
+           'rrp_jacobian_dot']
 
 REGRESSOR_FACTORS = (
     *(f'dalpha{j}' for j in (1, 2, 3)), '1',
@@ -47,6 +48,10 @@ REGRESSOR_FACTORS = (
 AXIS_FACTORS = ('dalpha_i', '1', *(f'Jit_i{k}*ddqr{k}' for k in (1, 2, 3)),
                 *(f'Jit_i{k}*dq{k}' for k in (1, 2, 3)),
                 *(f'Jit_i{k}*tanh(dq{k})' for k in (1, 2, 3)))
+
+# one theta for every axis (nn.basis regressor_shared): S_i with a constant force along x1
+# (gravity, task axis x1 vertical) only
+SHARED_FACTORS = ('dalpha_i', 'e_i1', *AXIS_FACTORS[2:])
 
 
 def rrp_jacobian_dot(q: np.ndarray, dq: np.ndarray, l1: float) -> np.ndarray:
@@ -75,7 +80,7 @@ class RegressorBasis:
     needs_q = True
 
     def __init__(self, params, n_joints: int = 3, kinematics=None,
-                 per_axis: bool = False) -> None:
+                 per_axis: bool = False, shared: bool = False) -> None:
         if int(n_joints) != 3 or (kinematics is not None
                                   and getattr(kinematics, 'guards', None) != 'rrp'):
             raise ParameterError(f'nn.basis regressor is derived for the RRP arm (3 joints), '
@@ -84,8 +89,10 @@ class RegressorBasis:
         self.params = params
         self.n_joints = 3
         self.l1 = float(getattr(kinematics, 'l1', 0.3))
-        self.per_axis = bool(per_axis)
-        self.factors = len(AXIS_FACTORS if self.per_axis else REGRESSOR_FACTORS)
+        self.shared = bool(shared)
+        self.per_axis = bool(per_axis) or self.shared
+        self.factors = len(SHARED_FACTORS if self.shared else
+                           AXIS_FACTORS if self.per_axis else REGRESSOR_FACTORS)
         self.size = self.factors
         self._inv_a = 1.0 / params.acceleration_scale
         self._inv_v = 1.0 / params.velocity_scale
@@ -116,8 +123,10 @@ class RegressorBasis:
         Jit, _, ddq_r = self.parts(Z, dq, q, J)
         lead = Z.shape[:-1]
         if self.per_axis:              # S_i = row i: (..., 3, 11)
+            one = (np.broadcast_to(np.array([[1.0], [0.0], [0.0]]), lead + (3, 1))
+                   if self.shared else np.ones(lead + (3, 1)))
             S = np.concatenate([
-                Z[..., 9:12, None] * self._inv_a, np.ones(lead + (3, 1)),
+                Z[..., 9:12, None] * self._inv_a, one,
                 Jit * ddq_r[..., None, :] * self._inv_a, Jit * dq[..., None, :] * self._inv_v,
                 Jit * np.tanh(dq * self._inv_f)[..., None, :]], axis=-1)
             if self._limit > 0.0:

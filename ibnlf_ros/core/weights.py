@@ -93,14 +93,14 @@ def basis_identity(nn, n_joints: int) -> dict:
                    range_high=_floats(nn.range_high), grid_inputs=list(nn.grid_inputs),
                    seed=int(nn.seed), centres_sha256=hashlib.sha256(centres.tobytes())
                    .hexdigest())
-    elif nn.basis in ('regressor', 'regressor_axes'):
-        from .regressor import AXIS_FACTORS, REGRESSOR_FACTORS
+    elif nn.basis in ('regressor', 'regressor_axes', 'regressor_shared'):
+        from .regressor import AXIS_FACTORS, REGRESSOR_FACTORS, SHARED_FACTORS
         out.update(velocity_scale=float(nn.velocity_scale),
                    acceleration_scale=float(nn.acceleration_scale),
                    friction_width=float(nn.friction_width),
                    factor_limit=float(nn.factor_limit),
-                   factors=list(AXIS_FACTORS if nn.basis == 'regressor_axes'
-                                else REGRESSOR_FACTORS))
+                   factors=list({'regressor': REGRESSOR_FACTORS, 'regressor_axes':
+                                 AXIS_FACTORS, 'regressor_shared': SHARED_FACTORS}[nn.basis]))
     else:
         from .structured import FACTORS
         out.update(lattice=list(nn.lattice), lattice_low=_floats(nn.lattice_low),

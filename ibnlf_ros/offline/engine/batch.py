@@ -105,7 +105,7 @@ def unsupported(sc, law: str = 'iblf') -> str | None:
         return f'the compiled engine is RRP only, got robot {sc.controller["robot"]!r}'
     if PlantConfig(sc.plant).payload_step_time >= 0.0:
         return 'the compiled engine has no payload step'
-    if sc.controller_params.nn.basis in ('regressor', 'regressor_axes'):
+    if sc.controller_params.nn.basis in ('regressor', 'regressor_axes', 'regressor_shared'):
         return (f'the compiled engine has no nn.basis '
                 f'{sc.controller_params.nn.basis} (numpy only)')
     center = sc.controller_params.box_center

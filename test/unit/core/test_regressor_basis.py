@@ -213,3 +213,60 @@ def test_refused_for_a_model_it_is_not_derived_for():
         make_basis(RBFParams(basis='regressor'), 7, None)
     with pytest.raises(ValueError, match='needs dq, q and J'):
         _basis()(np.zeros(12), np.zeros(3))
+
+
+@pytest.mark.parametrize('basis', ['regressor_axes', 'regressor_shared'])
+def test_per_axis_bases_represent_F_star_with_one_parameter_vector(basis):
+    """S_i per axis (row i of J^-T Y): F*_i = S_i theta with one theta for every axis, the
+    arm's parameters (m3 a_s, m3 g, i_k a_s, f_v v_s, f_c): fitted on all axes at once,
+    exact (rounding), and the fitted theta is the plant's."""
+    rng = np.random.default_rng(6)
+    b = make_basis(RBFParams(basis=basis, velocity_scale=3.0, acceleration_scale=10.0,
+                             friction_width=EPS_C), 3, KIN)
+    x, dx, alpha, dalpha, q, dq, J = _states(rng, 1500)
+    m3, D, Cp, Jd = _tip_factorisation(q, dq)
+    Ji = np.linalg.inv(J)
+    JiT = np.swapaxes(Ji, -1, -2)
+    M = DYN.inertia(q)
+    F = ((JiT @ M @ Ji @ dalpha[..., None])[..., 0]
+         + (JiT @ (Cp - M @ Ji @ Jd) @ Ji @ alpha[..., None])[..., 0]
+         + (JiT @ (DYN.gravity(q) + DYN.friction(dq))[..., None])[..., 0])
+    S = b(np.concatenate([x, dx, alpha, dalpha], -1), dq, q, J)
+    assert S.shape == (1500, 3, b.size)
+    if basis == 'regressor_axes':           # a constant per axis: theta_1 = m3 g there
+        S = S.copy()
+        S[:, 1:, 1] = 0.0
+    theta, rel = _fit(S.reshape(-1, b.size), F.reshape(-1))
+    print(f'{basis}: one theta for all axes, relative residual {rel:.2e}')
+    assert rel < 1e-8
+    d = D[0]
+    want = [m3 * 10.0, m3 * DYN.g, d[0, 0] * 10.0, d[1, 1] * 10.0, d[2, 2] * 10.0,
+            *[DYN.fv * 3.0] * 3, *[DYN.fc] * 3]
+    np.testing.assert_allclose(theta, want, rtol=1e-7, atol=1e-7)
+
+
+def test_shared_parameters_one_robot_equals_batched_and_rows_stay_equal():
+    p = controller_params_from({'nn.basis': 'regressor_shared', 'nn.velocity_scale': 3.0,
+                                'gamma': [1000.0] * 3, 'sigma': [1e-5] * 3})
+    one = [IblfController(p) for _ in range(3)]
+    many = IblfController(p, batch=3)
+    rng = np.random.default_rng(9)
+    x0 = np.array([[0.1, 0.8, 0.2], [-0.05, 0.6, -0.4], [0.0, -0.7, 0.5]])
+    for k in range(30):
+        q = KIN.ik(x0 + 0.01 * np.sin(0.1 * k))
+        dq = rng.normal(size=(3, 3)) * 0.1
+        ref = (x0[0] + [0.0, 0.02, 0.0], [0.0, 0.3, 0.1], [0.0, 0.0, 1.0])
+        tau_b, _ = many.step(q, dq, *ref, 0.001 if k else 0.0)
+        for i, c in enumerate(one):
+            tau, _ = c.step(q[i], dq[i], *ref, 0.001 if k else 0.0)
+            np.testing.assert_allclose(tau, tau_b[i], rtol=1e-12, atol=1e-12)
+    W = many.state.W
+    assert np.abs(W).max() > 0.0
+    np.testing.assert_array_equal(W[:, 0], W[:, 1])      # one theta: the rows are equal
+    np.testing.assert_array_equal(W[:, 0], W[:, 2])
+    for i, c in enumerate(one):
+        np.testing.assert_allclose(c.state.W[0], W[i], rtol=0, atol=1e-12)
+    with pytest.raises(ParameterError, match='the same on all three'):
+        IblfController(controller_params_from({'nn.basis': 'regressor_shared',
+                                               'gamma': [1000.0, 10.0, 10.0],
+                                               'sigma': [1e-5] * 3}))
