@@ -31,6 +31,8 @@ Only the RRP arm (``RRPKinematics``): J_dot is its analytic derivative; another 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .errors import ParameterError
@@ -117,6 +119,10 @@ class RegressorBasis:
             raise ValueError('the regressor basis needs dq, q and J (the joint state and the '
                              'Jacobian)')
         Z = np.asarray(Z, dtype=float)
+        if self.per_axis and Z.shape in ((12,), (1, 12)) and np.size(dq) == 3:
+            S = self._one(Z.ravel().tolist(), np.ravel(dq).tolist(), np.ravel(q).tolist(),
+                          np.reshape(J, 9).tolist())
+            return S if Z.ndim == 1 else S[None]
         dq = np.broadcast_to(np.asarray(dq, dtype=float), Z.shape[:-1] + (3,))
         q = np.broadcast_to(np.asarray(q, dtype=float), Z.shape[:-1] + (3,))
         J = np.broadcast_to(np.asarray(J, dtype=float), Z.shape[:-1] + (3, 3))
@@ -137,6 +143,37 @@ class RegressorBasis:
             (Jit * ddq_r[..., None, :]).reshape(lead + (9,)) * self._inv_a,
             (Jit * dq[..., None, :]).reshape(lead + (9,)) * self._inv_v,
             (Jit * np.tanh(dq * self._inv_f)[..., None, :]).reshape(lead + (9,))], axis=-1)
+        if self._limit > 0.0:
+            np.clip(S, -self._limit, self._limit, out=S)
+        return S
+
+    def _one(self, z: list, dq: list, q: list, j: list) -> np.ndarray:
+        """S (3, m) of one robot (per-axis options): ``__call__``'s expressions on floats, J^-1
+        by its adjugate (J is 3 x 3 and, off the singular cylinder, well conditioned)."""
+        a, b, c, d, e, f, g, h, k = j
+        A, B, C = e * k - f * h, f * g - d * k, d * h - e * g       # cofactors of row 1
+        det = a * A + b * B + c * C
+        r = 1.0 / det
+        # J^-1 = adj(J) / det; rows of J^-1
+        inv = [[A * r, (c * h - b * k) * r, (b * f - c * e) * r],
+               [B * r, (a * k - c * g) * r, (c * d - a * f) * r],
+               [C * r, (b * g - a * h) * r, (a * e - b * d) * r]]
+        al, da = z[6:9], z[9:12]
+        dqr = [inv[m][0] * al[0] + inv[m][1] * al[1] + inv[m][2] * al[2] for m in range(3)]
+        Jd = rrp_jacobian_dot(np.array(q), np.array(dq), self.l1).tolist()
+        rhs = [da[m] - (Jd[m][0] * dqr[0] + Jd[m][1] * dqr[1] + Jd[m][2] * dqr[2])
+               for m in range(3)]
+        ddqr = [inv[m][0] * rhs[0] + inv[m][1] * rhs[1] + inv[m][2] * rhs[2] for m in range(3)]
+        ia, iv, ifr = self._inv_a, self._inv_v, self._inv_f
+        th = [math.tanh(w * ifr) for w in dq]
+        rows = []
+        for i in range(3):
+            jit = (inv[0][i], inv[1][i], inv[2][i])                 # row i of J^-T
+            one = ([1.0 if i == 0 else 0.0] if self.shared else [1.0])
+            rows.append([da[i] * ia, *one, *(jit[m] * ddqr[m] * ia for m in range(3)),
+                         *(jit[m] * dq[m] * iv for m in range(3)),
+                         *(jit[m] * th[m] for m in range(3))])
+        S = np.array(rows)
         if self._limit > 0.0:
             np.clip(S, -self._limit, self._limit, out=S)
         return S

@@ -20,13 +20,17 @@ that RMS (``ratio`` = warm / zero <= 0.5) for every pair.
 references in turn (``learn`` s each, one run after the other): more of the box and more
 directions of motion than one reference covers.
 
-``python -m ibnlf_ros.offline.warmstart [SCENARIO] [--seed 1] [--per-kind 1]`` prints the
-JSON (the pairs, the ratios, their median and worst, ``target_met``).
+``python -m ibnlf_ros.offline.warmstart [SCENARIO] [--seed 1] [--per-kind 1] [--set KEY=VALUE]``
+prints the JSON (the pairs, the ratios, their median and worst, ``target_met``). ``--set``
+(repeatable) overrides one controller parameter of the scenario, its value read as YAML
+(``--set nn.basis=regressor_shared --set gamma=[1000,1000,1000]``): a variant of a preset
+measured without copying its file.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -34,6 +38,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ibnlf_ros.core.weights import read_weights, write_weights
 from ibnlf_ros.scenario import Scenario, load_scenario
@@ -41,7 +46,7 @@ from ibnlf_ros.scenario import Scenario, load_scenario
 from .references import KINDS, _Stacked, _start_on, suite
 from .simulate import scenario_weights_identity, simulate_batch
 
-__all__ = ['warm_start_table', 'main', 'TARGET_RATIO']
+__all__ = ['warm_start_table', 'with_settings', 'main', 'TARGET_RATIO']
 
 TARGET_RATIO = 0.5         # the warm start halves the RMS of the first window
 
@@ -159,8 +164,8 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
                      'violations': int(s2['violations'][k])})
     ratios = np.array([r['ratio'] for r in rows])
     return {
-        'scenario': sc.name, 'seed': seed, 'per_kind': per_kind, 'learn_on': learn_on,
-        'learn_s': learn,
+        'scenario': sc.name, 'settings': _settings_of(sc), 'seed': seed,
+        'per_kind': per_kind, 'learn_on': learn_on, 'learn_s': learn,
         'window_s': window, 'effort_limit': limit, 'references': names,
         'learned_late_rms': dict(zip(names, late.tolist())),
         'learn_violations': dict(zip(names, s['violations'].tolist())),
@@ -176,6 +181,33 @@ def warm_start_table(scenario: str | Scenario = 'general', seed: int = 1, per_ki
     }
 
 
+def with_settings(sc: Scenario, settings) -> Scenario:
+    """``sc`` with controller parameters overridden: ``settings`` ['KEY=VALUE', ...], each
+    VALUE read as YAML; the result is checked as the scenario loader checks a file."""
+    over = {}
+    for item in settings or ():
+        key, sep, value = item.partition('=')
+        if not sep or not key.strip():
+            raise ValueError(f'--set takes KEY=VALUE (a controller parameter), got {item!r}')
+        over[key.strip()] = yaml.safe_load(value)
+    if not over:
+        return sc
+    out = dataclasses.replace(sc, controller=dict(sc.controller, **over))
+    out.controller_params                    # noqa: B018  (raises on a bad value, naming it)
+    return out
+
+
+def _settings_of(sc: Scenario) -> dict:
+    """The parameters a warm start depends on, as the table records them."""
+    p = sc.controller_params
+    return {'basis': p.nn.basis, 'features': int(p.nn.feature_count(3)),
+            'gamma': p.gamma.tolist(), 'sigma': p.sigma.tolist(),
+            'velocity_scale': float(p.nn.velocity_scale),
+            'acceleration_scale': float(p.nn.acceleration_scale),
+            'friction_width': float(p.nn.friction_width),
+            'factor_limit': float(p.nn.factor_limit)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='warmstart', description=__doc__.split('\n\n')[0])
     ap.add_argument('scenario', nargs='?', default='general',
@@ -187,13 +219,16 @@ def main(argv=None) -> int:
     ap.add_argument('--learn', type=float, default=20.0, help='learning run [s]')
     ap.add_argument('--window', type=float, default=4.0, help='compared window [s]')
     ap.add_argument('--limit', type=float, default=1000.0, help='effort limits')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='override a controller parameter of the scenario (repeatable)')
     ap.add_argument('--save-dir', type=Path, default=None,
                     help='keep the learned weights files here')
     ap.add_argument('--learn-on', choices=('one', 'others'), default='one',
                     help='one: each other reference of the suite (the target\'s pairs); '
                          'others: all the other references in turn, one run per reference')
     a = ap.parse_args(argv)
-    table = warm_start_table(a.scenario, a.seed, a.per_kind, a.kinds.split(','), a.learn,
+    sc = with_settings(load_scenario(a.scenario), a.set)
+    table = warm_start_table(sc, a.seed, a.per_kind, a.kinds.split(','), a.learn,
                              a.window, a.limit, a.save_dir,
                              progress=lambda m: print(f'warmstart: {m}', file=sys.stderr),
                              learn_on=a.learn_on)

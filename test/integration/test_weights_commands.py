@@ -124,3 +124,31 @@ def test_warmstart_prints_the_comparison_as_json(tmp_path):
     w = read_weights(tmp_path / 'circle-1.0.weights.npz',
                      scenario_weights_identity(load_scenario('tuned')))
     assert w.info['reference'] == 'circle-1.0'
+
+
+def test_warmstart_set_measures_a_variant_of_the_preset(tmp_path):
+    """--set overrides controller parameters: the table records them and the weights files
+    belong to the variant's basis (the preset's own identity refuses them)."""
+    from ibnlf_ros.core.weights import WeightsMismatchError
+    from ibnlf_ros.offline.warmstart import with_settings
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general',
+                        '--kinds', 'circle,tour', '--learn', '1', '--window', '0.5',
+                        '--set', 'nn.basis=regressor_shared', '--set', 'gamma=[500,500,500]',
+                        '--save-dir', str(tmp_path)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    t = json.loads(r.stdout)
+    assert t['settings']['basis'] == 'regressor_shared' and t['settings']['features'] == 11
+    assert t['settings']['gamma'] == [500.0] * 3 and t['pairs_total'] == 2
+    variant = with_settings(load_scenario('general'), ['nn.basis=regressor_shared'])
+    w = read_weights(tmp_path / 'tour-1.0.weights.npz', scenario_weights_identity(variant))
+    np.testing.assert_array_equal(w.W[0], w.W[1])          # one theta for every axis
+    with pytest.raises(WeightsMismatchError, match='basis.basis'):
+        read_weights(tmp_path / 'tour-1.0.weights.npz',
+                     scenario_weights_identity(load_scenario('general')))
+    bad = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general',
+                          '--set', 'nn.basis=lattice'], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and "'lattice'" in bad.stderr and 'nn.basis' in bad.stderr
+    with pytest.raises(ValueError, match='KEY=VALUE'):
+        with_settings(load_scenario('general'), ['gamma'])

@@ -270,3 +270,20 @@ def test_shared_parameters_one_robot_equals_batched_and_rows_stay_equal():
         IblfController(controller_params_from({'nn.basis': 'regressor_shared',
                                                'gamma': [1000.0, 10.0, 10.0],
                                                'sigma': [1e-5] * 3}))
+
+
+@pytest.mark.parametrize('basis', ['regressor_axes', 'regressor_shared'])
+def test_one_robot_path_equals_the_batched_formula(basis):
+    """The scalar path of one robot (J^-1 by its adjugate) and the vectorised one agree."""
+    rng = np.random.default_rng(10)
+    b = make_basis(RBFParams(basis=basis, velocity_scale=3.0, acceleration_scale=3.0,
+                             factor_limit=10.0), 3, KIN)
+    x, dx, alpha, dalpha, q, dq, J = _states(rng, 50)
+    Z = np.concatenate([x, dx, alpha * 3.0, dalpha * 3.0], -1)   # some entries clip at 10
+    many = b(Z, dq, q, J)
+    assert np.abs(many).max() == 10.0
+    for i in range(50):
+        np.testing.assert_allclose(b(Z[i], dq[i], q[i], J[i]), many[i], rtol=1e-12,
+                                   atol=1e-12)
+        np.testing.assert_allclose(b(Z[i:i + 1], dq[i:i + 1], q[i:i + 1], J[i:i + 1]),
+                                   many[i:i + 1], rtol=1e-12, atol=1e-12)
