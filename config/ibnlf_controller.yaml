@@ -51,7 +51,7 @@ ibnlf_controller:
       grid_inputs: [0, 1, 2]
       # Seed of the random and halton layouts (read-only)
       seed: 0
-      # What S(Z) is: rbf, the paper's Gaussian RBF network (the nn.nodes .. nn.seed above); structured, a lattice over the position times the factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below) (read-only)
+      # What S(Z) is: rbf, the paper's Gaussian RBF network (the nn.nodes .. nn.seed above); structured, a lattice over the position times the factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below); regressor, regressor_axes, regressor_shared: the RRP arm's rigid-body regressor, whose ideal weights are constants of the arm (numpy only; the nn.velocity_scale .. nn.factor_limit below) (read-only)
       basis: 'rbf'
       # structured: lattice nodes per position axis (x1, x2, x3) (read-only)
       lattice: [3, 9, 9]

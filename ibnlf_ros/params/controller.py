@@ -91,7 +91,10 @@ CONTROLLER_SCHEMA = (
     _P('nn.basis', 'string', 'rbf', 'What S(Z) is: rbf, the paper\'s Gaussian RBF network '
        '(the nn.nodes .. nn.seed above); structured, a lattice over the position times the '
        'factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics '
-       'are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below)',
+       'are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below); '
+       'regressor, regressor_axes, regressor_shared: the RRP arm\'s rigid-body regressor, whose '
+       'ideal weights are constants of the arm (numpy only; the nn.velocity_scale .. '
+       'nn.factor_limit below)',
        read_only=True, choices=BASES),
     _P('nn.lattice', 'int_array', [3, 9, 9], 'structured: lattice nodes per position axis '
        '(x1, x2, x3)', read_only=True, length=3, min=1, max=1000),
