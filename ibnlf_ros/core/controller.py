@@ -177,9 +177,11 @@ class ControllerParams:
 class AdaptiveState:
     """Mutable adaptive state: W (N, 3, l), p_hat (N, 3) and what the pending Euler step needs.
 
-    The derivative of (22) at the previous sample is kept in factored form, S (N, l) and
-    omega (N, 3) with a per-robot ``active`` flag: W_dot = -Gamma (omega S^T + sigma W), where
-    W is still the previous sample's W when the step is taken.
+    The derivative of (22) at the previous sample is kept in factored form, S (N, l) (or
+    (N, 3, l), an S_i per axis: ``per_axis``; ``shared``: one parameter vector, the axes'
+    terms summed) and omega (N, 3) with a per-robot ``active`` flag:
+    W_dot = -Gamma (omega S^T + sigma W), where W is still the previous sample's W when the
+    step is taken.
     """
 
     def __init__(self, params: ControllerParams, batch: int, features: int | None = None) -> None:
@@ -260,18 +262,22 @@ class IblfController:
         self.frozen = False
 
     def _new_state(self, params: ControllerParams) -> AdaptiveState:
+        self._check_shared(params)
         st = AdaptiveState(params, self.batch, self.rbf.size)
         if getattr(self.rbf, 'per_axis', False):
             st.per_axis = True
             st.shared = bool(getattr(self.rbf, 'shared', False))
-            if st.shared and not (np.all(params.gamma == params.gamma[0])
-                                  and np.all(params.sigma == params.sigma[0])):
-                raise ParameterError(f'nn.basis {params.nn.basis} adapts one parameter vector '
-                                     f'for every axis: gamma and sigma must be the same on '
-                                     f'all three, got gamma {params.gamma.tolist()}, sigma '
-                                     f'{params.sigma.tolist()}')
             st.reset()
         return st
+
+    def _check_shared(self, params: ControllerParams) -> None:
+        if getattr(self.rbf, 'shared', False) and not (
+                np.all(params.gamma == params.gamma[0])
+                and np.all(params.sigma == params.sigma[0])):
+            raise ParameterError(f'nn.basis {params.nn.basis} adapts one parameter vector for '
+                                 f'every axis: gamma and sigma must be the same on all three, '
+                                 f'got gamma {params.gamma.tolist()}, sigma '
+                                 f'{params.sigma.tolist()}')
 
     def _set(self, params: ControllerParams) -> None:
         self.params = params
@@ -320,6 +326,7 @@ class IblfController:
             self._set(params)
             self.state = self._new_state(params)
         else:
+            self._check_shared(params)
             self.params = params
             self.state.params = params
             self._lists(params)

@@ -21,8 +21,10 @@ Bases (``basis``): ``rbf`` (the above, the default) or ``structured``, the latti
 ``ibnlf_ros.core.structured`` (issue 18), which reads ``lattice``, ``lattice_low``,
 ``lattice_high``, ``lattice_width``, ``velocity_scale``, ``acceleration_scale``,
 ``friction_width`` and ``factor_limit`` and ignores the RBF fields (nodes, centers, width,
-input_scale, ranges).
-``make_basis`` builds either; ``feature_count`` is the length l of S either way.
+input_scale, ranges); or ``regressor``, ``regressor_axes``, ``regressor_shared``, the RRP
+arm's rigid-body regressor of ``ibnlf_ros.core.regressor`` (velocity, acceleration and
+friction scales, factor limit; needs q and J, built with the kinematics).
+``make_basis`` builds any; ``feature_count`` is the length l of S either way.
 """
 
 from __future__ import annotations

@@ -21,12 +21,20 @@ the joint-space inertias i_k, viscous and Coulomb friction per joint enter throu
     S = [alpha_dot / a_s (3), 1 (1), vec(J^-T diag(ddq_r)) / a_s (9), vec(J^-T diag(dq)) / v_s (9),
          vec(J^-T diag(tanh(dq / eps_f))) (9)]   (l = 31)
 
-serves every axis, each axis i with its own weights: the ideal W*_i picks the entries of row i
-(m3 a_s on alpha_dot_i, m3 g on 1 for i = 1, i_k a_s on (J^-T)_ik ddq_r,k, f_v,k v_s, f_c,k)
-and is a constant, the same on every path. The controller knows J (the kinematics), not theta.
+serves every axis (``nn.basis: regressor``), each axis i with its own weights: the ideal W*_i
+picks the entries of row i (m3 a_s on alpha_dot_i, m3 g on 1 for i = 1, i_k a_s on
+(J^-T)_ik ddq_r,k, f_v,k v_s, f_c,k) and is a constant, the same on every path. Two per-axis
+options give axis i only row i, S_i (11,), so S is (..., 3, 11) and the law uses W_i^T S_i:
+``regressor_axes`` (a constant force on every axis; each axis adapts its own copy of theta)
+and ``regressor_shared`` (the constant force along x1 only, gravity; one theta for all axes,
+W's rows equal, adapted by theta_dot = -Gamma (sum_i S_i omega_i + sigma theta): (R3) of
+docs/derivations.md). The controller knows J (the kinematics), not theta.
 ``factor_limit`` > 0 clips every entry to +-limit (0: no clip), so S is bounded for any state.
+One robot of a per-axis option takes a scalar path (``_one``, J^-1 by its adjugate).
 
-Only the RRP arm (``RRPKinematics``): J_dot is its analytic derivative; another model is refused.
+Only the RRP arm (``RRPKinematics``): J_dot is its analytic derivative, and the structure
+(a point mass at the tip, constant joint inertias) is that arm's; another model is refused.
+Measured for issue 18's warm start: docs/scenarios.md ("A basis whose weights are the arm's").
 """
 
 from __future__ import annotations

@@ -266,6 +266,14 @@ def test_shared_parameters_one_robot_equals_batched_and_rows_stay_equal():
     np.testing.assert_array_equal(W[:, 0], W[:, 2])
     for i, c in enumerate(one):
         np.testing.assert_allclose(c.state.W[0], W[i], rtol=0, atol=1e-12)
+    st = many.state                             # (R3): -Gamma (sum_i S_i omega_i + sigma W)
+    want = -1000.0 * (np.einsum('ni,nil->nl', st.omega, st.S)[:, None, :] + 1e-5 * st.W)
+    np.testing.assert_allclose(st.pending_dW(), np.where(st.active[:, None, None], want, 0.0),
+                               rtol=1e-12, atol=1e-12)
+    bad = controller_params_from({'nn.basis': 'regressor_shared', 'nn.velocity_scale': 3.0,
+                                  'gamma': [1000.0, 500.0, 1000.0], 'sigma': [1e-5] * 3})
+    with pytest.raises(ParameterError, match=r'gamma \[1000.0, 500.0, 1000.0\]'):
+        many.set_params(bad)                    # a live gain change is checked too
     with pytest.raises(ParameterError, match='the same on all three'):
         IblfController(controller_params_from({'nn.basis': 'regressor_shared',
                                                'gamma': [1000.0, 10.0, 10.0],
