@@ -276,7 +276,9 @@ class ControllerNode(LifecycleNode):
         self._publish_box(params)
         nn = params.nn
         basis = (f'{nn.nodes} RBF nodes ({nn.centers})' if nn.basis == 'rbf' else
-                 f'structured basis, lattice {list(nn.lattice)}, l = {core.rbf.size}')
+                 f'structured basis, lattice {list(nn.lattice)}, l = {core.rbf.size}'
+                 if nn.basis == 'structured' else
+                 f'{nn.basis} basis (the RRP arm\'s rigid-body regressor), l = {core.rbf.size}')
         start = (f'W_hat and p_hat from {self._weights_path(source)}' if source else
                  f'W_hat(0) = weight_initial = {params.weight_initial:g}')
         self.get_logger().info(f'configured: law {values["law"]}, joints {self.joints}, '
