@@ -64,6 +64,9 @@ AXIS_FACTORS = ('dalpha_i', '1', *(f'Jit_i{k}*ddqr{k}' for k in (1, 2, 3)),
 SHARED_FACTORS = ('dalpha_i', 'e_i1', *AXIS_FACTORS[2:])
 
 
+SINGULAR = 1e-12          # |det J| below this: S = 0 (the RRP arm's det J = -q3^2 sin q2)
+
+
 def rrp_jacobian_dot(q: np.ndarray, dq: np.ndarray, l1: float) -> np.ndarray:
     """J_dot = sum_k dJ/dq_k dq_k of ``RRPKinematics.jacobian``: (..., 3, 3)."""
     q1, q2, q3 = q[..., 0], q[..., 1], q[..., 2]
@@ -84,7 +87,9 @@ def rrp_jacobian_dot(q: np.ndarray, dq: np.ndarray, l1: float) -> np.ndarray:
 
 
 class RegressorBasis:
-    """S(Z, dq, q, J) (..., 31) for Z (..., 12) = [x, dx, alpha, dalpha] (module docstring)."""
+    """S(Z, dq, q, J) for Z (..., 12) = [x, dx, alpha, dalpha]: (..., 31) for ``regressor``,
+    (..., 3, 11) per axis (module docstring). Where J is singular (|det J| < ``SINGULAR``, on
+    the cylinder the RRP guards keep the arm off) S is 0: no NN force and no learning there."""
 
     needs_dq = True
     needs_q = True
@@ -93,8 +98,8 @@ class RegressorBasis:
                  per_axis: bool = False, shared: bool = False) -> None:
         if int(n_joints) != 3 or (kinematics is not None
                                   and getattr(kinematics, 'guards', None) != 'rrp'):
-            raise ParameterError(f'nn.basis regressor is derived for the RRP arm (3 joints), '
-                                 f'got a model with {n_joints} joints '
+            raise ParameterError(f'nn.basis {params.basis} is derived for the RRP arm (3 '
+                                 f'joints), got a model with {n_joints} joints '
                                  f'({type(kinematics).__name__})')
         self.params = params
         self.n_joints = 3
@@ -116,6 +121,7 @@ class RegressorBasis:
     def parts(self, Z, dq, q, J):
         """(J^-T (..., 3, 3), dq_r, ddq_r (..., 3)) of the module docstring."""
         alpha, dalpha = Z[..., 6:9], Z[..., 9:12]
+        J = np.where(self._singular(J)[..., None, None], np.eye(3), J)   # S is 0 there
         dq_r = np.linalg.solve(J, alpha[..., None])[..., 0]
         Jd = rrp_jacobian_dot(q, dq, self.l1)
         ddq_r = np.linalg.solve(J, (dalpha - (Jd @ dq_r[..., None])[..., 0])[..., None])[..., 0]
@@ -136,6 +142,7 @@ class RegressorBasis:
         J = np.broadcast_to(np.asarray(J, dtype=float), Z.shape[:-1] + (3, 3))
         Jit, _, ddq_r = self.parts(Z, dq, q, J)
         lead = Z.shape[:-1]
+        singular = self._singular(J)
         if self.per_axis:              # S_i = row i: (..., 3, 11)
             one = (np.broadcast_to(np.array([[1.0], [0.0], [0.0]]), lead + (3, 1))
                    if self.shared else np.ones(lead + (3, 1)))
@@ -145,7 +152,7 @@ class RegressorBasis:
                 Jit * np.tanh(dq * self._inv_f)[..., None, :]], axis=-1)
             if self._limit > 0.0:
                 np.clip(S, -self._limit, self._limit, out=S)
-            return S
+            return np.where(singular[..., None, None], 0.0, S)
         S = np.concatenate([
             Z[..., 9:12] * self._inv_a, np.ones(lead + (1,)),
             (Jit * ddq_r[..., None, :]).reshape(lead + (9,)) * self._inv_a,
@@ -153,7 +160,11 @@ class RegressorBasis:
             (Jit * np.tanh(dq * self._inv_f)[..., None, :]).reshape(lead + (9,))], axis=-1)
         if self._limit > 0.0:
             np.clip(S, -self._limit, self._limit, out=S)
-        return S
+        return np.where(singular[..., None], 0.0, S)
+
+    @staticmethod
+    def _singular(J) -> np.ndarray:
+        return ~(np.abs(np.linalg.det(J)) >= SINGULAR)
 
     def _one(self, z: list, dq: list, q: list, j: list) -> np.ndarray:
         """S (3, m) of one robot (per-axis options): ``__call__``'s expressions on floats, J^-1
@@ -161,6 +172,8 @@ class RegressorBasis:
         a, b, c, d, e, f, g, h, k = j
         A, B, C = e * k - f * h, f * g - d * k, d * h - e * g       # cofactors of row 1
         det = a * A + b * B + c * C
+        if not abs(det) >= SINGULAR:
+            return np.zeros((3, self.factors))
         r = 1.0 / det
         # J^-1 = adj(J) / det; rows of J^-1
         inv = [[A * r, (c * h - b * k) * r, (b * f - c * e) * r],

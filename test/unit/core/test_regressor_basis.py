@@ -295,3 +295,19 @@ def test_one_robot_path_equals_the_batched_formula(basis):
                                    atol=1e-12)
         np.testing.assert_allclose(b(Z[i:i + 1], dq[i:i + 1], q[i:i + 1], J[i:i + 1]),
                                    many[i:i + 1], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('basis', ['regressor', 'regressor_shared'])
+def test_singular_jacobian_gives_no_force_not_an_error(basis):
+    """On the singular cylinder (q3 = 0 or sin q2 = 0) J^-1 does not exist: S is 0 there, on
+    the scalar and the batched path, and finite next to it."""
+    b = make_basis(RBFParams(basis=basis, velocity_scale=3.0, factor_limit=10.0), 3, KIN)
+    Z = np.full(12, 0.3)
+    dq = np.array([0.1, -0.2, 0.05])
+    for q in ([0.2, 0.0, 0.8], [0.2, 0.7, 0.0]):
+        J = KIN.jacobian(np.array(q))
+        assert np.all(b(Z, dq, q, J) == 0.0)
+        ok = np.array([0.2, 0.7, 0.8])
+        two = b(np.tile(Z, (2, 1)), np.tile(dq, (2, 1)), np.array([q, ok]),
+                np.stack([J, KIN.jacobian(ok)]))
+        assert np.all(two[0] == 0.0) and np.isfinite(two[1]).all() and np.any(two[1] != 0.0)
