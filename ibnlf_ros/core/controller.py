@@ -177,9 +177,11 @@ class ControllerParams:
 class AdaptiveState:
     """Mutable adaptive state: W (N, 3, l), p_hat (N, 3) and what the pending Euler step needs.
 
-    The derivative of (22) at the previous sample is kept in factored form, S (N, l) and
-    omega (N, 3) with a per-robot ``active`` flag: W_dot = -Gamma (omega S^T + sigma W), where
-    W is still the previous sample's W when the step is taken.
+    The derivative of (22) at the previous sample is kept in factored form, S (N, l) (or
+    (N, 3, l), an S_i per axis: ``per_axis``; ``shared``: one parameter vector, the axes'
+    terms summed) and omega (N, 3) with a per-robot ``active`` flag:
+    W_dot = -Gamma (omega S^T + sigma W), where W is still the previous sample's W when the
+    step is taken.
     """
 
     def __init__(self, params: ControllerParams, batch: int, features: int | None = None) -> None:
@@ -187,13 +189,18 @@ class AdaptiveState:
         self.batch = batch
         # l, the length of S: nn.nodes for the RBF basis; the law's basis size otherwise
         self.features = params.nn.nodes if features is None else int(features)
+        # a per-axis basis (nn.regressor_axes: per_axis) gives each axis its own S_i: S (N, 3, l)
+        self.per_axis = False
+        # ... and with one parameter vector theta for every axis (nn.basis regressor_shared):
+        # every row of W is theta, each axis's S_i omega_i drives it: W_i -= h Gamma sum_j
+        self.shared = False
         self.reset()
 
     def reset(self) -> None:
         p, n, l_ = self.params, self.batch, self.features
         self.W = np.full((n, 3, l_), float(p.weight_initial))
         self.p_hat = np.tile(p.p_hat_initial, (n, 1))
-        self.S = np.zeros((n, l_))              # S(Z) at the previous sample
+        self.S = np.zeros((n, 3, l_) if self.per_axis else (n, l_))   # S at the previous sample
         self.omega = np.zeros((n, 3))           # omega at the previous sample
         self.dp = np.zeros_like(self.p_hat)     # p_hat_dot at the previous sample (23)
         self.active = np.zeros(n, dtype=bool)   # adapt at the next step?
@@ -201,8 +208,11 @@ class AdaptiveState:
     def pending_dW(self) -> np.ndarray:
         """W_dot of (22) that the next step will integrate (zero where inactive)."""
         p = self.params
-        dW = -p.gamma[:, None] * (self.omega[:, :, None] * self.S[:, None, :]
-                                  + p.sigma[:, None] * self.W)
+        S = self.S if self.S.ndim == 3 else self.S[:, None, :]
+        g = self.omega[:, :, None] * S
+        if self.shared:
+            g = np.broadcast_to(g.sum(axis=1, keepdims=True), g.shape)
+        dW = -p.gamma[:, None] * (g + p.sigma[:, None] * self.W)
         return np.where(self.active[:, None, None], dW, 0.0)
 
 
@@ -248,12 +258,30 @@ class IblfController:
         self._rrp = getattr(kin, 'guards', None) == 'rrp'
         self._revolute = np.asarray(kin.revolute, dtype=bool)
         self._set(params)
-        self.state = AdaptiveState(params, batch, self.rbf.size)
+        self.state = self._new_state(params)
         self.frozen = False
+
+    def _new_state(self, params: ControllerParams) -> AdaptiveState:
+        self._check_shared(params)
+        st = AdaptiveState(params, self.batch, self.rbf.size)
+        if getattr(self.rbf, 'per_axis', False):
+            st.per_axis = True
+            st.shared = bool(getattr(self.rbf, 'shared', False))
+            st.reset()
+        return st
+
+    def _check_shared(self, params: ControllerParams) -> None:
+        if getattr(self.rbf, 'shared', False) and not (
+                np.all(params.gamma == params.gamma[0])
+                and np.all(params.sigma == params.sigma[0])):
+            raise ParameterError(f'nn.basis {params.nn.basis} adapts one parameter vector for '
+                                 f'every axis: gamma and sigma must be the same on all three, '
+                                 f'got gamma {params.gamma.tolist()}, sigma '
+                                 f'{params.sigma.tolist()}')
 
     def _set(self, params: ControllerParams) -> None:
         self.params = params
-        self.rbf = make_basis(params.nn, self.n_joints)     # RBF or structured (issue 18)
+        self.rbf = make_basis(params.nn, self.n_joints, self.kinematics)  # any nn.basis
         self._one_basis = hasattr(self.rbf, 'one')          # S of one robot from floats
         self._lists(params)
 
@@ -298,8 +326,9 @@ class IblfController:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
         if params.nn != self.params.nn:
             self._set(params)
-            self.state = AdaptiveState(params, self.batch, self.rbf.size)
+            self.state = self._new_state(params)
         else:
+            self._check_shared(params)
             self.params = params
             self.state.params = params
             self._lists(params)
@@ -348,15 +377,24 @@ class IblfController:
                     W0 *= leak[0]
                 else:
                     W0 *= np.array(leak)[:, None]
-                W0 -= np.multiply.outer([a * o for a, o in zip(hg, st.omega[0].tolist())],
-                                        st.S[0])
+                hw = [a * o for a, o in zip(hg, st.omega[0].tolist())]
+                if st.shared:           # one theta: W_i -= h Gamma sum_j omega_j S_j
+                    W0 -= np.multiply.outer(hg, np.dot(st.omega[0], st.S[0]))
+                elif st.per_axis:       # S_i per axis: W_i -= h Gamma_i omega_i S_i
+                    W0 -= np.array(hw)[:, None] * st.S[0]
+                else:
+                    W0 -= np.multiply.outer(hw, st.S[0])
                 st.p_hat[0] = [max(v + h * d, 0.0) for v, d in zip(            # (23), >= 0
                     st.p_hat[0].tolist(), st.dp[0].tolist())]
             else:
                 a = st.active[:, None]
                 hg = np.where(a, h * p.gamma, 0.0)                                # (N, 3)
                 st.W *= (1.0 - hg * p.sigma)[:, :, None]
-                st.W -= (hg * st.omega)[:, :, None] * st.S[:, None, :]
+                if st.shared:
+                    st.W -= hg[:, :, None] * np.einsum('ni,nil->nl', st.omega, st.S)[:, None]
+                else:
+                    st.W -= (hg * st.omega)[:, :, None] * (st.S if st.per_axis
+                                                            else st.S[:, None, :])
                 st.p_hat += np.where(a, h * st.dp, 0.0)                           # (23)
                 np.maximum(st.p_hat, 0.0, out=st.p_hat)  # p_hat estimates a bound: keep >= 0
 
@@ -393,7 +431,9 @@ class IblfController:
             alpha, dalpha, phi = iblf.axis_terms(xs, dx, xdr, dxd, ddxd, kc, p.kz)   # (13), (18)
             omega = dx - alpha                                                       # (5)
             Z = np.concatenate([xr, dx, alpha, dalpha], axis=-1)
-        if self.batch == 1 and self._one_basis:     # the structured basis from the floats
+        if getattr(self.rbf, 'needs_q', False):     # the regressor basis: J^-T Y(q, dq, ...)
+            S = self.rbf(Z, dq, q, J)
+        elif self.batch == 1 and self._one_basis:   # the structured basis from the floats
             S = self.rbf.one([*xrl, *dxl, *al, *dal], dql)[None]                  # (1, l)
         else:
             S = self.rbf(Z, dq) if self.rbf.needs_dq else self.rbf(Z)               # (N, l)
@@ -401,7 +441,8 @@ class IblfController:
         if self.batch == 1:
             twl = [math.tanh(o / d) for o, d in zip(oml, self._delta_list)]
             txl = [-k * o - f + w - ph * t for k, o, f, w, ph, t in zip(
-                self._kw_list, oml, phil, np.dot(st.W[0], S[0]).tolist(),
+                self._kw_list, oml, phil,
+                (np.dot(st.W[0], S[0]) if S.ndim == 2 else _w_dot_s(st.W, S)[0]).tolist(),
                 st.p_hat[0].tolist(), twl)]
             trl = [_dot(col, txl) for col in zip(*Jl)]                # (19) tau = J^T tau_x
             if self.n_joints == 3:
@@ -544,7 +585,10 @@ def _dot(a, b) -> float:
 
 
 def _w_dot_s(W: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """W^T S per axis (N, 3) for W (N, 3, l), S (N, l); one robot: one BLAS product."""
+    """W^T S per axis (N, 3) for W (N, 3, l), S (N, l) (or W_i^T S_i for a per-axis S
+    (N, 3, l)); one robot: one BLAS product."""
+    if S.ndim == 3:
+        return np.einsum('nil,nil->ni', W, S)
     if W.shape[0] == 1:
         return np.dot(W[0], S[0])[None]
     return (W @ S[:, :, None])[:, :, 0]

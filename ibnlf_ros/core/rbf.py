@@ -21,8 +21,10 @@ Bases (``basis``): ``rbf`` (the above, the default) or ``structured``, the latti
 ``ibnlf_ros.core.structured`` (issue 18), which reads ``lattice``, ``lattice_low``,
 ``lattice_high``, ``lattice_width``, ``velocity_scale``, ``acceleration_scale``,
 ``friction_width`` and ``factor_limit`` and ignores the RBF fields (nodes, centers, width,
-input_scale, ranges).
-``make_basis`` builds either; ``feature_count`` is the length l of S either way.
+input_scale, ranges); or ``regressor``, ``regressor_axes``, ``regressor_shared``, the RRP
+arm's rigid-body regressor of ``ibnlf_ros.core.regressor`` (velocity, acceleration and
+friction scales, factor limit; needs q and J, built with the kinematics).
+``make_basis`` builds any; ``feature_count`` is the length l of S either way.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ __all__ = ['RBFParams', 'RBFNetwork', 'RBFLayout', 'LAYOUTS', 'BASES', 'N_INPUTS
 
 N_INPUTS = 12
 LAYOUTS = ('literal', 'grid', 'halton', 'random')
-BASES = ('rbf', 'structured')
+BASES = ('rbf', 'structured', 'regressor', 'regressor_axes', 'regressor_shared')
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37)
 
 
@@ -124,6 +126,15 @@ class RBFParams:
         """l, the length of S: ``nodes`` (rbf), or lattice nodes x (16 + n_joints)."""
         if self.basis == 'rbf':
             return self.nodes
+        if self.basis == 'regressor':
+            from .regressor import REGRESSOR_FACTORS
+            return len(REGRESSOR_FACTORS)
+        if self.basis == 'regressor_axes':
+            from .regressor import AXIS_FACTORS
+            return len(AXIS_FACTORS)
+        if self.basis == 'regressor_shared':
+            from .regressor import SHARED_FACTORS
+            return len(SHARED_FACTORS)
         from .structured import FACTORS
         return int(np.prod(self.lattice)) * (len(FACTORS) + int(n_joints))
 
@@ -219,10 +230,19 @@ class RBFNetwork:
         return np.exp(-np.maximum(d2, 0.0))
 
 
-def make_basis(params: RBFParams, n_joints: int = 3):
+def make_basis(params: RBFParams, n_joints: int = 3, kinematics=None):
     """The basis ``params.basis`` names: ``RBFNetwork`` or ``StructuredBasis``. Either is
     called as S(Z, dq) -> (..., l), l = ``size`` = ``params.feature_count(n_joints)``."""
     if params.basis == 'rbf':
         return RBFNetwork(params)
+    if params.basis == 'regressor':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics)
+    if params.basis == 'regressor_axes':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics, per_axis=True)
+    if params.basis == 'regressor_shared':
+        from .regressor import RegressorBasis
+        return RegressorBasis(params, n_joints, kinematics, shared=True)
     from .structured import StructuredBasis
     return StructuredBasis(params, n_joints)
