@@ -810,3 +810,66 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
     free(same);
     return 0;
 }
+
+/* ---- one robot, one sample: the controller node's compiled hot path ------------------------
+ * ibnlf_step_one = IblfController.step for one robot (batch 1) through the same `step` as
+ * _block, plus what the node's diagnostics and Supervisor.after_step read. The adaptive state
+ * is the caller's: W (3, l), p_hat (3,), S_prev (l,) or the structured factors, om_prev,
+ * dp_prev (3,), active (1,); same (l,) and E (the layer's scratch) as in _block. frozen: no
+ * adaptation step, and none pending after (IblfController.frozen). dt: the measured interval
+ * (<= 0: no adaptation step; above max_adaptation_dt: capped). Returns 0, or 1 when x_ref
+ * leaves the box |x_d,i| < kc_i (IblfController's ReferenceError_; nothing changed), or 2 for
+ * a non-finite or implausible input (|v| >= 1e6; _check_plausible); both leave the state as
+ * it was. */
+typedef struct {
+    double x[3], z[3], omega[3], tau_x[3], tau_unsaturated[3], weight_norms[3], p_hat[3];
+    double barrier_margin[3], shortfall[3];
+    double adapted_dt;
+    i64 saturated, violation, dt_capped;
+} OneStep;
+
+int ibnlf_step_one(const double *q, const double *dq, const double *xd, const double *dxd,
+                   const double *ddxd, double dt, i64 frozen, double *W, double *p_hat,
+                   double *S_prev, double *om_prev, double *dp_prev, u8 *active,
+                   const IblfParams *P, const RbfLayout *net, const StructuredLayout *lat,
+                   const u8 *same, double l1, double *E, double *tau, OneStep *out)
+{
+    const double *in[5] = {q, dq, xd, dxd, ddxd};
+    for (int r = 0; r < 5; r++)
+        for (int a = 0; a < 3; a++)
+            if (!(fabs(in[r][a]) < 1e6))
+                return 2;
+    if (!isfinite(dt))
+        return 2;
+    for (int a = 0; a < 3; a++)
+        if (fabs(xd[a]) >= P->kc[a])
+            return 1;
+    double h = dt > 0.0 && !frozen ? pmin(dt, P->max_adaptation_dt) : 0.0;
+    StepOut o;
+    int flags[3];
+    step(0, q, dq, xd, dxd, ddxd, h, W, p_hat, S_prev, om_prev, dp_prev, active, P, net, lat,
+         same, l1, tau, &o, E, flags);
+    if (frozen)
+        active[0] = 0;
+    double x[3], J[3][3];
+    fk_jac(q, l1, x, J);
+    for (int a = 0; a < 3; a++) {
+        out->x[a] = o.x[a];
+        out->z[a] = o.z[a];
+        out->omega[a] = o.om[a];
+        out->tau_x[a] = o.tx[a];
+        out->weight_norms[a] = o.wn[a];
+        out->p_hat[a] = p_hat[a];
+        out->barrier_margin[a] = o.margin[a];
+        out->shortfall[a] = o.shortfall[a];
+    }
+    /* the nominal J^T tau_x (tau_unsaturated) while no bound is violated (Supervisor.after_step
+       reads it only then); on a violation tau_x is the push-back direction, and so is this */
+    for (int j = 0; j < 3; j++)
+        out->tau_unsaturated[j] = o.tx[0] * J[0][j] + o.tx[1] * J[1][j] + o.tx[2] * J[2][j];
+    out->adapted_dt = h;
+    out->saturated = flags[0];
+    out->violation = flags[1];
+    out->dt_capped = dt > P->max_adaptation_dt;
+    return 0;
+}
