@@ -10,6 +10,7 @@ from setuptools.command.develop import develop
 
 package_name = 'ibnlf_ros'
 ENGINE = Path(__file__).resolve().parent / 'ibnlf_ros' / 'offline' / 'engine'
+NODES = Path(__file__).resolve().parent / 'ibnlf_ros' / 'nodes'
 
 
 def _build_engine(dest: Path, warn) -> None:
@@ -25,6 +26,17 @@ def _build_engine(dest: Path, warn) -> None:
         warn(f'the C engine (simulate --engine c) was not built: {exc}')
     else:
         print(f'built the C engine: {built}')
+    # the controller's compiled hot path (hot_path compiled): the same engine.c on rcl
+    spec = importlib.util.spec_from_file_location('_ibnlf_rt', NODES / 'rt_build.py')
+    rtb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rtb)
+    try:
+        built = rtb.build_packaged(Path(dest).parents[1] / 'nodes', ENGINE / 'engine.c',
+                                   NODES / 'hotpath_rt.c')
+    except rtb.BuildError as exc:
+        warn(f'the compiled hot path (hot_path compiled) was not built: {exc}')
+    else:
+        print(f'built the compiled hot path: {built}')
 
 
 class BuildPy(build_py):
@@ -44,6 +56,7 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
     package_data={'ibnlf_ros.offline.engine': ['engine.c'],    # BuildPy compiles it
+                  'ibnlf_ros.nodes': ['hotpath_rt.c'],
                   'ibnlf_ros.live': ['SceneUpdate.json']},
     cmdclass={'build_py': BuildPy, 'develop': Develop},
     data_files=[

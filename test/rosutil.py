@@ -51,6 +51,11 @@ _SLICE = 100 // _WORKERS
 _domains = itertools.count((os.getpid() * 7) % _SLICE)
 
 
+# hot_path of every controller Procs starts (None: the node's default); the ``hot_path``
+# fixture of test/ros/conftest.py sets it for the tests that run on both paths
+HOT_PATH: str | None = None
+
+
 def require_install() -> None:
     missing = [e for e in EXECUTABLES if not (LIB / e).is_file()]
     assert not missing, (f'{missing} not installed under {LIB} (found through '
@@ -90,6 +95,8 @@ class Procs:
 
     def start(self, name: str, exe: str, *args: str, **kw) -> subprocess.Popen:
         require_install()
+        if exe == 'controller' and HOT_PATH:     # the ``hot_path`` fixture (ros/conftest.py)
+            args = (*args, '--ros-args', '-p', f'hot_path:={HOT_PATH}')
         log = open(self.tmp / f'{name}.log', 'w')
         p = subprocess.Popen([str(LIB / exe), *args], stdout=log, stderr=subprocess.STDOUT,
                              env=self.env, start_new_session=True, **kw)

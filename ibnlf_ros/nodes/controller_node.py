@@ -55,6 +55,8 @@ from ..params.controller import (
     weights_identity,
 )
 from ..params.ros import declare_schema, install_validator, read_schema
+from .compiled import DRAIN_PERIOD, CompiledPath
+from .compiled import choose as choose_hot_path
 from .conversions import (
     MessageError,
     command_msg,
@@ -63,6 +65,7 @@ from .conversions import (
     trajectory_from_msg,
 )
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
+from .rt import HotPathUnavailable
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPICS', 'PARAMETERS_QOS',
            'LATCHED_QOS', 'PATH_POINTS', 'default_weights_path']
@@ -154,8 +157,21 @@ class ControllerNode(LifecycleNode):
         self._last_diag = 0.0
 
         qos = LOSSLESS_QOS if values['lossless_outputs'] else HIGH_RATE_DEPTH
-        self.cmd_pub = self.create_publisher(Float64MultiArray, '/effort_controller/commands',
-                                             qos)
+        # hot_path: compiled runs /joint_states -> step -> command in a C thread (compiled.py)
+        self.hot_path, self._hot_path_why = choose_hot_path(values)
+        self.rt: CompiledPath | None = None
+        self.cmd_pub = None
+        if self.hot_path == 'compiled':
+            try:
+                self.rt = CompiledPath(self, self.joints, bool(values['lossless_outputs']),
+                                       HIGH_RATE_DEPTH)
+            except HotPathUnavailable as exc:
+                self.hot_path, self._hot_path_why = 'error', str(exc)
+        elif values['hot_path'] == 'auto':
+            self.get_logger().info(f'hot_path auto: python, because {self._hot_path_why}')
+        if self.rt is None:
+            self.cmd_pub = self.create_publisher(Float64MultiArray,
+                                                 '/effort_controller/commands', qos)
         # the state topics go without the default QoS-event handlers (fewer waitables for the
         # executor); the command topic keeps them: a QoS mismatch there is what users must see
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
@@ -173,7 +189,8 @@ class ControllerNode(LifecycleNode):
 
         install_validator(self, CONTROLLER_SCHEMA, extra=self._state_checks)
         self.add_post_set_parameters_callback(self._on_params_set)
-        self.loop.subscribe(JointState, '/joint_states', self._on_state, 10)
+        if self.rt is None:
+            self.loop.subscribe(JointState, '/joint_states', self._on_state, 10)
         self.create_subscription(MultiDOFJointTrajectory, '~/reference', self._on_reference,
                                  REFERENCE_QOS)
         self.create_subscription(PointStamped, '~/target', self._on_target, 10)
@@ -186,8 +203,13 @@ class ControllerNode(LifecycleNode):
         # diagnostics are for people: on the steady clock, so they flow before sim time runs
         self.create_timer(values['diagnostics_period'], self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        # the stale-state check runs beside the samples, on the steady clock
-        self.loop.periodic(min(self.sup.settings.state_timeout / 4.0, 0.02), self._check_stale)
+        if self.rt is not None:
+            # the C thread checks for stale states; the main thread drains its records
+            self.loop.periodic(DRAIN_PERIOD, self.rt.drain)
+        else:
+            # the stale-state check runs beside the samples, on the steady clock
+            self.loop.periodic(min(self.sup.settings.state_timeout / 4.0, 0.02),
+                               self._check_stale)
 
     def _joint_names(self, values: dict) -> list:
         """The joints of the command, in order: rrp names its three; a URDF model's chain."""
@@ -253,8 +275,12 @@ class ControllerNode(LifecycleNode):
                 raise ValueError(f"law {values['law']!r} knows only a box centred at the "
                                  f'origin, got box_center {params.box_center.tolist()}: use '
                                  "law 'iblf'")
+            if self.hot_path == 'error':
+                raise ValueError(f'hot_path {values["hot_path"]} cannot run here: '
+                                 f'{self._hot_path_why}')
             # the law is read-only: iblf, or a model-free baseline for comparisons
-            core = make_law(values['law'], params, self.kinematics)
+            core = CompiledPath.make_core(params, self.kinematics) if self.rt is not None \
+                else make_law(values['law'], params, self.kinematics)
             identity = weights_identity(values, self.kinematics, params=params)
             source = values['weights_file']
             if source:
@@ -273,6 +299,9 @@ class ControllerNode(LifecycleNode):
             self.sup = Supervisor(self._settings(values))
             self._pending_event = self._event_msg()
             self.decimation = int(values['state_decimation'])
+        if self.rt is not None:
+            self.rt.configured(core, self._settings(values), self._pending_event)
+            self._pending_event = None
         self._publish_box(params)
         nn = params.nn
         basis = (f'{nn.nodes} RBF nodes ({nn.centers})' if nn.basis == 'rbf' else
@@ -280,13 +309,20 @@ class ControllerNode(LifecycleNode):
         start = (f'W_hat and p_hat from {self._weights_path(source)}' if source else
                  f'W_hat(0) = weight_initial = {params.weight_initial:g}')
         self.get_logger().info(f'configured: law {values["law"]}, joints {self.joints}, '
-                               f'kc {params.kc.tolist()}, {basis}; {start}')
+                               f'kc {params.kc.tolist()}, {basis}; {start}; hot_path '
+                               f'{self.hot_path}')
         return _S.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         with self._handoff:
             self.sup.restart()
             self._active = True
+        if self.rt is not None and not self.rt.activate():
+            self.get_logger().error('activate failed: the compiled hot path does not answer '
+                                    f'({self.rt.hp.error() or "its thread stopped"})')
+            with self._handoff:
+                self._active = False
+            return _S.FAILURE
         self.get_logger().info('active: publishing efforts on /effort_controller/commands')
         return _S.SUCCESS
 
@@ -297,7 +333,10 @@ class ControllerNode(LifecycleNode):
             self._active = False
             if was:
                 self._last_cmd = np.zeros(len(self.joints))
-                self.cmd_pub.publish(command_msg(self._last_cmd, None))
+                if self.rt is not None:      # the C thread publishes it, then stops
+                    self.rt.stop_commanding()
+                else:
+                    self.cmd_pub.publish(command_msg(self._last_cmd, None))
         if was:
             self.get_logger().info(f'{why}: published a zero effort; no commands until '
                                    'activated')
@@ -313,6 +352,8 @@ class ControllerNode(LifecycleNode):
             self.refs = ReferenceManager()
             self._ref_peak = self._inbox_peak = None
             self._inbox = _Inbox()
+        if self.rt is not None:
+            self.rt.clear()
         return _S.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -344,14 +385,28 @@ class ControllerNode(LifecycleNode):
         up to 10 s until every output sample is acknowledged."""
         if self._active:
             self._stop_commanding('stopping')
-            self.cmd_pub.wait_for_all_acked(Duration(nanoseconds=200_000_000))
+            if self.rt is not None:
+                self.rt.wait_acked(0.2)
+            else:
+                self.cmd_pub.wait_for_all_acked(Duration(nanoseconds=200_000_000))
+        if self.rt is not None:
+            self.rt.drain()                  # the last samples' state topics and reports
         if self.values.get('lossless_outputs'):
             # a simulation: every reader (a recorder behind after a stall) gets the tail
             end = time.monotonic() + 10.0
-            for pub in (self.cmd_pub, *self.state_pubs.values()):
+            if self.rt is not None:
+                self.rt.wait_acked(10.0)
+            for pub in [p for p in (self.cmd_pub, *self.state_pubs.values()) if p is not None]:
                 while not pub.wait_for_all_acked(Duration(nanoseconds=100_000_000)) and \
                         time.monotonic() < end:
                     pass
+        if self.rt is not None:              # its rcl entities go before the node
+            self.rt.destroy()
+
+    def destroy_node(self):
+        if self.rt is not None:
+            self.rt.destroy()
+        return super().destroy_node()
 
     # -- parameters (executor thread) -------------------------------------------------------
     def _state_checks(self, v: dict) -> list[str]:
@@ -375,6 +430,9 @@ class ControllerNode(LifecycleNode):
         entry = (values, controller_params_from(values, self.kinematics), self._event_msg())
         with self._handoff:
             self._inbox.params = entry
+            core = self.core
+        if self.rt is not None and core is not None:
+            self.rt.new_params(core, entry, self._settings(values))
         self._publish_box(entry[1])
 
     def _event_msg(self) -> ParameterEvent:
@@ -454,7 +512,9 @@ class ControllerNode(LifecycleNode):
             with self._handoff:
                 reason = self.sup.check_reference(peak, self._kc_in_force())
                 counted = reason is not None
-                if reason is None:
+                if reason is None and self.rt is not None:
+                    reason = self.rt.add_reference(None, traj, peak)
+                elif reason is None:
                     self._inbox.references = self._inbox.references + [(None, traj, peak)]
                     self._inbox_peak = _peak(self._inbox_peak, peak)
         if reason is not None:
@@ -479,7 +539,11 @@ class ControllerNode(LifecycleNode):
             return
         with self._handoff:
             reason = self.sup.check_reference(peak, self._kc_in_force())
-            if reason is None:
+            if reason is None and self.rt is not None:
+                reason = self.rt.add_reference(start, traj, peak)
+                if reason is not None:
+                    self.sup.refuse_reference()
+            elif reason is None:
                 self._inbox.references = self._inbox.references + [(start, traj, peak)]
                 self._inbox_peak = _peak(self._inbox_peak, peak)
         if reason is not None:
@@ -492,7 +556,10 @@ class ControllerNode(LifecycleNode):
     # -- services (executor thread) ---------------------------------------------------------
     def _on_reset(self, request, response):
         with self._handoff:
-            self._inbox.reset = True
+            if self.rt is not None:
+                self.rt.reset()
+            else:
+                self._inbox.reset = True
         response.success = True
         response.message = 'W_hat and p_hat reset to their initial values at the next sample'
         self.get_logger().info(response.message)
@@ -500,7 +567,10 @@ class ControllerNode(LifecycleNode):
 
     def _on_freeze(self, request, response):
         with self._handoff:
-            self._inbox.freeze = bool(request.data)
+            if self.rt is not None:
+                self.rt.freeze(bool(request.data))
+            else:
+                self._inbox.freeze = bool(request.data)
         response.success = True
         response.message = ('adaptation frozen' if request.data else 'adaptation running') + \
             ' from the next sample'
@@ -517,7 +587,17 @@ class ControllerNode(LifecycleNode):
         in the executor thread."""
         with self._stepping:
             core, identity = self.core, self._weights_identity
-            state = None if core is None or not hasattr(core, 'state') else snapshot(core)
+            state = None if core is None or not hasattr(core, 'state') or self.rt is not None \
+                else snapshot(core)
+        if self.rt is not None and core is not None:
+            # the C thread copies W and p_hat between two samples
+            state = self.rt.snapshot()
+            if state is None:
+                response.success = False
+                response.message = ('not saved: the compiled hot path did not copy the '
+                                    'weights within 2 s')
+                self.get_logger().error(response.message)
+                return response
         path = self._weights_path(self.values['weights_file'])
         if state is None:
             response.success = False
@@ -671,17 +751,24 @@ class ControllerNode(LifecycleNode):
         st = DiagnosticStatus(level=bytes([level]), name=f'{self.get_name()}: control',
                               message=message, hardware_id=','.join(self.joints))
         p = self.params
-        frozen = self.core.frozen if self.core is not None else False
+        frozen = (self.rt.frozen if self.rt is not None else self.core.frozen) \
+            if self.core is not None else False
+        cmd_matched = self.rt.hp.subscription_count() if self.rt is not None else \
+            self.cmd_pub.get_subscription_count()
+        ref_active = self.rt.reference_active() if self.rt is not None else \
+            (self.refs.active or bool(self._inbox.references))
         st.values = [KeyValue(key=k, value=str(v)) for k, v in (
             ('lifecycle_state', 'active' if self._active else
              ('inactive' if self.core is not None else 'unconfigured')),
             ('samples', self.samples), *self.sup.counts.items(),
             # the fewest matched readers of any output topic: a recorder matched on them all
             # (the demo waits for it before the plant starts)
-            ('outputs_matched', min(pub.get_subscription_count()
-                                    for pub in (self.cmd_pub, *self.state_pubs.values()))),
-            ('ignored_states', self.ignored_states),
-            ('reference_active', self.refs.active or bool(self._inbox.references)),
+            ('outputs_matched', min([cmd_matched] + [pub.get_subscription_count()
+                                                     for pub in self.state_pubs.values()])),
+            ('ignored_states', self.ignored_states if self.rt is None else self.rt.hp.ignored),
+            ('reference_active', ref_active),
+            ('hot_path', self.hot_path),
+            *((('dropped_records', self.rt.hp.dropped),) if self.rt is not None else ()),
             ('adaptation_frozen', frozen),
             ('kc', None if p is None else p.kc.tolist()),
             ('box_center', None if p is None else p.box_center.tolist()),

@@ -18,7 +18,7 @@ from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.nodes.conversions import command_stamp, ns_to_time, trajectory_to_msg
 from ibnlf_ros.params.controller import controller_params_from
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures("hot_path")]
 KIN = RRPKinematics()
 Q0 = KIN.ik(np.array([0.21, 0.64, 0.84]))
 JOINTS = ['joint1', 'joint2', 'joint3']

@@ -1,0 +1,238 @@
+"""The controller node's side of ``hot_path: compiled`` (``rt.HotPath``, hotpath_rt.c).
+
+In compiled mode the node has no Python /joint_states subscription and no Python command
+publisher: the C thread takes every JointState, steps and publishes the effort. The node
+keeps its parameters, lifecycle, validation, references, services and diagnostics, and
+``CompiledPath`` is the bridge:
+
+- hand-over (executor thread): a configured core or a new parameter set becomes a new model
+  (``set_model``), a reference a trajectory record (``add_reference``), reset / freeze /
+  ~/save_weights / (de)activation request bits; none of them waits for a sample, except
+  deactivation, which waits until the C thread has published the zero effort that is the
+  last command, and ~/save_weights, which waits for its copy of W and p_hat;
+- the drain (main thread, every ``DRAIN_PERIOD``): the C thread's per-sample records feed
+  the same ``Supervisor`` the python path uses (``on_state`` with the same stamps and steady
+  times, ``after_step`` with the same diagnostics, ``stale`` and ``fault``), so the counts
+  and reports are the python path's; the state topics go out through the node's
+  ``_publish_state``; ~/parameters_in_effect is stamped with the first sample that used the
+  set. Records the ring had no room for are counted (``dropped_records`` in /diagnostics).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..core.supervisor import WARN, Event
+from ..offline.engine.one import CompiledModel
+from ..offline.engine.one import unsupported as _unsupported
+from . import rt
+
+__all__ = ['CompiledPath', 'choose', 'DRAIN_PERIOD']
+
+DRAIN_PERIOD = 0.01          # [s] the main thread drains the records this often
+
+
+def choose(values: dict) -> tuple[str, str]:
+    """('compiled' or 'python', why) for the parameter ``hot_path``; ('error', why) when
+    compiled was asked for and cannot run here."""
+    asked = values['hot_path']
+    if asked == 'python':
+        return 'python', 'hot_path python'
+    why = _unsupported(values['robot'], values['law'], SimpleNamespace(
+        box_center=np.asarray(values['box_center'], dtype=float)))
+    if why is None:
+        try:
+            rt.library()
+        except (rt.HotPathUnavailable, OSError) as exc:
+            why = str(exc)
+    if why is None:
+        return 'compiled', 'hot_path compiled'
+    return ('python' if asked == 'auto' else 'error'), why
+
+
+def _bad_state_reason(r, joints) -> str:
+    code, info = int(r['code']), r['info']
+    if code == rt.B_LENGTHS:
+        return (f'JointState arrays have lengths name={int(info[0])}, position='
+                f'{int(info[1])}, velocity={int(info[2])}; expected all equal')
+    if code == rt.B_DUPLICATE:
+        return (f'JointState names one joint more than once (entries {int(info[0])} and '
+                f'{int(info[1])}); expected each name once')
+    if code == rt.B_MISSING:
+        missing = [j for k, j in enumerate(joints) if int(info[0]) >> k & 1]
+        return (f'JointState lacks joints {missing}: got {int(info[1])} names, expected '
+                f'{list(joints)}')
+    return (f'JointState not finite: position {info[:3].tolist()}, velocity '
+            f'{info[3:].tolist()}')
+
+
+class CompiledPath:
+    """The node's bridge to its C thread (see the module docstring)."""
+
+    def __init__(self, node, joints, lossless: bool, depth: int) -> None:
+        self.node = node
+        self.hp = rt.HotPath(node, joints, lossless, depth)
+        self.frozen = False
+        self._events: dict[int, tuple] = {}   # gen -> (params entry or None, ParameterEvent)
+        self._gen_seen = 0
+        self._hold_peak = None
+        self.last_dropped = 0
+
+    # -- hand-over (executor thread) ------------------------------------------------------
+    @staticmethod
+    def make_core(params, kinematics) -> CompiledModel:
+        return CompiledModel(params, kinematics, rt.library())
+
+    def configured(self, core: CompiledModel, settings, event) -> None:
+        """A configured core: references start over, the model applies from the next
+        sample, and ``event`` is published stamped with it."""
+        self.hp.request(rt.R_CLEAR)
+        self._hold_peak = None
+        gen = self.hp.set_model(core, settings)
+        self._events[gen] = (None, event)
+
+    def new_params(self, core: CompiledModel, entry, settings) -> None:
+        values, params, event = entry
+        core.set_params(params)
+        gen = self.hp.set_model(core, settings)
+        self._events[gen] = (entry, event)
+
+    def add_reference(self, start_ns, traj, peak) -> str | None:
+        """None when handed over, else why not."""
+        if self.hp.pending_references() >= 200:
+            return (f'{self.hp.pending_references()} trajectories are in force or scheduled '
+                    f'already; expected fewer than 200 (send one that replaces them)')
+        if not self.hp.add_reference(start_ns, traj, peak):
+            return 'the hot path has 256 references waiting for the next sample; expected fewer'
+        return None
+
+    def peak(self):
+        p = self.hp.peak()
+        if self._hold_peak is None:
+            return p
+        return self._hold_peak if p is None else np.maximum(p, self._hold_peak)
+
+    def reference_active(self) -> bool:
+        return self.hp.pending_references() > 0 or self._hold_peak is not None
+
+    def reset(self) -> None:
+        self.hp.request(rt.R_RESET)
+
+    def freeze(self, on: bool) -> None:
+        self.frozen = bool(on)
+        self.hp.request(rt.R_FREEZE if on else rt.R_THAW)
+
+    def clear(self) -> None:
+        self.hp.request(rt.R_CLEAR)
+        self._hold_peak = None
+
+    def activate(self) -> bool:
+        return self.hp.request(rt.R_ACTIVATE, 2.0)
+
+    def stop_commanding(self) -> None:
+        self.hp.stop_commanding(2.0)
+
+    def snapshot(self):
+        return self.hp.snapshot(2.0)
+
+    # -- the drain (main thread) ----------------------------------------------------------
+    def drain(self) -> int:
+        node = self.node
+        recs = self.hp.drain()
+        dropped = self.hp.dropped
+        if dropped != self.last_dropped:
+            node._report(Event(WARN, f'{dropped - self.last_dropped} sample records of the '
+                               f'compiled hot path dropped (ring full; {dropped} in all): '
+                               'their state topics and reports are missing', True))
+            self.last_dropped = dropped
+        if recs is None:
+            return 0
+        sup = node.sup
+        for r in recs:
+            kind, stamp, now = int(r['kind']), int(r['stamp_ns']), int(r['now_ns'])
+            self._apply_gen(int(r['gen']), stamp)
+            if kind == rt.K_BAD_STATE:
+                sup.last_state_at = now
+                self._fault(f'bad JointState skipped: {_bad_state_reason(r, node.joints)}',
+                            r)
+                continue
+            if kind == rt.K_STALE:
+                reason = sup.stale(now) or (f'stale state: no JointState for '
+                                            f'{float(r["info"][0]):.3f} s (state_timeout '
+                                            f'{sup.settings.state_timeout:g} s, steady clock)')
+                self._fault(reason, r)
+                continue
+            dt, events = sup.on_state(stamp, now)
+            for e in events:
+                node._report(e)
+            if kind == rt.K_REFUSED:
+                why = ('x_ref: no reference yet' if int(r['code']) == rt.F_NO_REFERENCE else
+                       f'x_ref {r["info"][:3].tolist()} leaves the constraint set |x_i| < '
+                       f'kc_i = {node.params.kc.tolist()}' if int(r['code']) == 1 else
+                       'inputs must be finite and within +-1e6')
+                self._fault(f'control step refused: {why}', r)
+                continue
+            d = r['d']
+            if int(r['flags']) & rt.F_HOLD:
+                x = d['x'].copy()
+                self._hold_peak = np.abs(x)
+                node._ref_peak = self.peak()
+                node._report(Event(WARN, f'no reference yet: holding x = {x.tolist()}'))
+            diag = SimpleNamespace(
+                x=d['x'][None].copy(), z=d['z'][None].copy(), omega=d['omega'][None].copy(),
+                tau_x=d['tau_x'][None].copy(), tau_unsaturated=d['tau_unsaturated'][None].copy(),
+                weight_norms=d['weight_norms'][None].copy(), p_hat=d['p_hat'][None].copy(),
+                barrier_margin=d['barrier_margin'][None].copy(),
+                shortfall=d['shortfall'][None].copy(),
+                saturated=np.array([bool(d['saturated'])]),
+                violation=np.array([bool(d['violation'])]),
+                adapted_dt=np.array([float(d['adapted_dt'])]), dt_capped=bool(d['dt_capped']),
+                singular_value=None, near_singular=None)
+            xd = r['xd'].copy()
+            node._x_last = diag.x[0]
+            node._ref_now = (xd, r['dxd'].copy(), r['ddxd'].copy())
+            node._last_cmd = r['tau'].copy()
+            node.samples += 1
+            for e in sup.after_step(diag, node.params.kc, node.params.effort_limit, dt):
+                node._report(e)
+            if node.samples % node.decimation == 0:
+                node._publish_state(stamp, diag, xd)
+        node._ref_peak = self.peak()
+        return len(recs)
+
+    def _apply_gen(self, gen: int, stamp: int) -> None:
+        """The first record of model ``gen``: its parameter set is in effect from here."""
+        if gen <= self._gen_seen or stamp < 0:     # (a stale fault has no stamp)
+            return
+        node = self.node
+        for g in sorted(k for k in self._events if k <= gen):
+            entry, event = self._events.pop(g)
+            if entry is not None:
+                values, params, _ = entry
+                node.params, node.values = params, values
+                node.sup.settings = node._settings(values)
+                node.decimation = int(values['state_decimation'])
+                with node._handoff:
+                    if node._inbox.params is entry:
+                        node._inbox.params = None
+                node.get_logger().info('new parameters in effect from this sample on')
+            if g == gen and event is not None and stamp >= 0:
+                sec, nsec = divmod(stamp, 1_000_000_000)
+                event.stamp.sec, event.stamp.nanosec = sec, nsec
+                node.params_pub.publish(event)
+        self._gen_seen = gen
+
+    def _fault(self, reason: str, r) -> None:
+        node = self.node
+        _, event = node.sup.fault(reason, node._last_cmd)    # counts it, as the python path
+        node._last_cmd = r['tau'].copy()                      # what the C thread published
+        node._report(event)
+
+    # -- teardown ------------------------------------------------------------------------
+    def wait_acked(self, timeout: float) -> bool:
+        return self.hp.wait_acked(timeout)
+
+    def destroy(self) -> None:
+        self.hp.destroy()
