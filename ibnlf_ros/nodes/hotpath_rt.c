@@ -80,6 +80,7 @@ enum { B_LENGTHS = 1, B_DUPLICATE = 2, B_MISSING = 3, B_NOT_FINITE = 4 };
 /* One sample's record for Python. Mirrored by rt.py. */
 typedef struct {
     i64 kind, stamp_ns, now_ns, gen, flags, code;
+    i64 step_ns;                  /* how long ibnlf_step_one took (steady clock) */
     double dt;
     double tau[3], xd[3], dxd[3], ddxd[3], q[3], dq[3];
     double info[6];
@@ -593,6 +594,7 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
     double tau[3];
     RtRecord *r = record_slot(rt);
     OneStep local, *d = r != NULL ? &r->d : &local;
+    i64 t_step = now_ns();
     int rc = ibnlf_step_one(q, dq, xd, dxd, ddxd, dt, rt->frozen, m->W, m->p_hat, m->S_prev,
                             m->om_prev, m->dp_prev, m->active, &m->P, m->net, m->lat, m->same,
                             m->l1, m->E, tau, d);
@@ -601,6 +603,7 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
         fault(rt, K_REFUSED, stamp, 1, rc, inf, t_now);
         return;
     }
+    t_step = now_ns() - t_step;
     char label[48];
     snprintf(label, sizeof label, "stamp=%lld", (long long)stamp);
     memcpy(rt->last_cmd, tau, sizeof tau);
@@ -611,6 +614,7 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
         r->now_ns = t_now;
         r->gen = m->gen;
         r->flags = flags;
+        r->step_ns = t_step;
         r->dt = dt;
         for (int a = 0; a < 3; a++) {
             r->tau[a] = tau[a];
@@ -955,6 +959,23 @@ int ibnlf_rt_sample_reference(Rt *rt, i64 t_ns, double *out)
 {
     pick_up_refs(rt);
     return ref_sample(rt, t_ns, out, out + 3, out + 6);
+}
+
+/* benchmarks/bench.py: the steady-clock time of each of n steps of model m on the states
+ * q, dq (n, 3) towards x_d (3,) at rest, into out_ns (n,) */
+void ibnlf_rt_time_steps(RtModel *m, i64 n, const double *q, const double *dq,
+                         const double *xd, double dt, double *out_ns)
+{
+    const double zero[3] = {0.0, 0.0, 0.0};
+    for (i64 k = 0; k < n; k++) {
+        double tau[3];
+        OneStep o;
+        i64 t0 = now_ns();
+        (void)ibnlf_step_one(q + 3 * k, dq + 3 * k, xd, zero, zero, dt, 0, m->W, m->p_hat,
+                             m->S_prev, m->om_prev, m->dp_prev, m->active, &m->P, m->net,
+                             m->lat, m->same, m->l1, m->E, tau, &o);
+        out_ns[k] = (double)(now_ns() - t0);
+    }
 }
 
 void ibnlf_rt_offline_free(Rt *rt)

@@ -68,7 +68,8 @@ class RtTraj(ctypes.Structure):
 
 class RtRecord(ctypes.Structure):
     _fields_ = [('kind', _I64), ('stamp_ns', _I64), ('now_ns', _I64), ('gen', _I64),
-                ('flags', _I64), ('code', _I64), ('dt', _D), ('tau', _D * 3), ('xd', _D * 3),
+                ('flags', _I64), ('code', _I64), ('step_ns', _I64), ('dt', _D),
+                ('tau', _D * 3), ('xd', _D * 3),
                 ('dxd', _D * 3), ('ddxd', _D * 3), ('q', _D * 3), ('dq', _D * 3),
                 ('info', _D * 6), ('d', OneStep)]
 
@@ -155,7 +156,9 @@ def _declare(lib) -> None:
             ('ibnlf_rt_error', ctypes.c_char_p, [_P]),
             ('ibnlf_rt_offline', _P, []),
             ('ibnlf_rt_sample_reference', ctypes.c_int, [_P, _I64, _P]),
-            ('ibnlf_rt_offline_free', None, [_P])):
+            ('ibnlf_rt_offline_free', None, [_P]),
+            ('ibnlf_rt_time_steps', None, [ctypes.POINTER(RtModel), _I64, _P, _P, _P, _D,
+                                           _P])):
         f = getattr(lib, name)
         f.restype = res
         f.argtypes = args
@@ -176,6 +179,28 @@ def trajectory_record(traj, start_ns: int | None, tid: int):
         keep += [coef, h]
         r.coef, r.h = coef.ctypes.data, h.ctypes.data
     return r, keep
+
+
+def model_record(core: CompiledModel, settings, gen: int):
+    """(RtModel, the objects it points into) of ``core`` and the supervisor settings."""
+    st = core.state
+    snap_W = np.zeros_like(st.W[0])
+    snap_p = np.zeros(3)
+    m = RtModel(P=core.record, net=None if core.net is None else ctypes.addressof(core.net),
+                lat=None if core.lat is None else ctypes.addressof(core.lat),
+                same=core.same.ctypes.data, E=core.E.ctypes.data, W=st.W.ctypes.data,
+                p_hat=st.p_hat.ctypes.data, S_prev=st.S.ctypes.data,
+                om_prev=st.omega.ctypes.data, dp_prev=st.dp.ctypes.data,
+                active=st.active.ctypes.data, snap_W=snap_W.ctypes.data,
+                snap_p=snap_p.ctypes.data, nodes=core.nodes, s_row=st.S.shape[1],
+                weight_initial=float(core.params.weight_initial),
+                p_hat_initial=tuple(float(v) for v in core.params.p_hat_initial),
+                l1=float(core.kinematics.l1), state_timeout=float(settings.state_timeout),
+                resync_after=float(settings.resync_after),
+                hold_last=int(settings.fault_action == 'hold_last'), gen=gen)
+    keep = (core.net, core.lat, core.record, core.same, core.E, st.W, st.p_hat, st.S,
+            st.omega, st.dp, st.active, snap_W, snap_p)
+    return m, keep
 
 
 class HotPath:
@@ -213,23 +238,7 @@ class HotPath:
         """Hand ``core`` (its params, NN and adaptive arrays) and the supervisor settings
         over; they apply from the next sample. Returns the model's gen."""
         self._gen += 1
-        st = core.state
-        snap_W = np.zeros_like(st.W[0])
-        snap_p = np.zeros(3)
-        m = RtModel(P=core.record, net=None if core.net is None else ctypes.addressof(core.net),
-                    lat=None if core.lat is None else ctypes.addressof(core.lat),
-                    same=core.same.ctypes.data, E=core.E.ctypes.data, W=st.W.ctypes.data,
-                    p_hat=st.p_hat.ctypes.data, S_prev=st.S.ctypes.data,
-                    om_prev=st.omega.ctypes.data, dp_prev=st.dp.ctypes.data,
-                    active=st.active.ctypes.data, snap_W=snap_W.ctypes.data,
-                    snap_p=snap_p.ctypes.data, nodes=core.nodes, s_row=st.S.shape[1],
-                    weight_initial=float(core.params.weight_initial),
-                    p_hat_initial=tuple(float(v) for v in core.params.p_hat_initial),
-                    l1=float(core.kinematics.l1), state_timeout=float(settings.state_timeout),
-                    resync_after=float(settings.resync_after),
-                    hold_last=int(settings.fault_action == 'hold_last'), gen=self._gen)
-        keep = (core.net, core.lat, core.record, core.same, core.E, st.W, st.p_hat, st.S,
-                st.omega, st.dp, st.active, snap_W, snap_p)
+        m, keep = model_record(core, settings, self._gen)
         self._models[self._gen] = (m, keep)
         unused = int(self.lib.ibnlf_rt_set_model(self.h, ctypes.byref(m)))
         if unused:

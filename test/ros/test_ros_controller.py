@@ -3,6 +3,7 @@ services, and what it does with bad input (docs/topics.md, docs/safety.md)."""
 
 import numpy as np
 import pytest
+import rosutil
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters, SetParametersAtomically
@@ -224,6 +225,14 @@ def test_the_law_parameter_runs_a_baseline_through_the_node(ros, tmp_path, law):
     from ibnlf_ros.core.baselines import make_law
     rig = Rig(ros, tmp_path, f'law:={law}')
     try:
+        if rosutil.HOT_PATH == 'compiled':
+            # the compiled path runs the iBLF only: configure fails, naming why
+            want = f"the compiled hot path runs law iblf only, got law '{law}'"
+            spin_until(ros.executor, lambda: want in rig.procs.log('controller'), 30,
+                       'configure to fail naming the law')
+            assert 'configure failed: hot_path compiled cannot run here' in \
+                rig.procs.log('controller')
+            return
         rig.send_reference()
         tau = rig.state(dq=(0.1, -0.2, 0.05))
         params = controller_params_from({'effort_limit': [1000.0] * 3})
