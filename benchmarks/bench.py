@@ -186,18 +186,20 @@ def bench_pingpong(quick: bool, domain: int) -> dict:
             'ratio_controller_to_pingpong': c['median_us'] / b['median_us']}
 
 
-def bench_blackout(quick: bool, domain: int) -> dict:
+def bench_blackout(quick: bool, domain: int, hot_path: str = 'python') -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
     the same run) and while benchmarks/disturb.py sends parameter sets, 100k-point
     references, service calls or ~/save_weights calls (each writes the weights file).
-    Target: each worst gap within 5 ms of the baseline's."""
+    Target: each worst gap within 5 ms of the baseline's. ``hot_path``: the controller's
+    1 kHz path (python or compiled)."""
     e = Env(domain)
     n = 1500 if quick else 4000
-    out: dict = {}
+    out: dict = {'hot_path': hot_path}
     try:
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
-                 '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0'], 'controller')
+                 '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0',
+                 '-p', f'hot_path:={hot_path}'], 'controller')
         with _test_node(domain) as (node, ex):
             for phase in ('none', 'params', 'reference', 'services', 'save', 'none_again'):
                 d = None
@@ -226,7 +228,8 @@ def bench_blackout(quick: bool, domain: int) -> dict:
     return out
 
 
-def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1) -> dict:
+def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1,
+                   hot_path: str = 'python') -> dict:
     e = Env(domain)
     dur = 2.0 if quick else 5.0
     try:
@@ -234,7 +237,8 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER), '-p',
                  f'duration:={dur}'], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER), '-p',
-                 f'state_decimation:={decimation}', '-p', 'state_timeout:=1.0'], 'controller')
+                 f'state_decimation:={decimation}', '-p', 'state_timeout:=1.0',
+                 '-p', f'hot_path:={hot_path}'], 'controller')
         time.sleep(3.0)
         t0 = time.monotonic()
         plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER), '-p',
@@ -251,17 +255,18 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
             'steps_per_second': steps / run, 'real_time_factor_at_1khz': dur / run,
             'pingpong_rate_hz': pingpong_rate,
             'ratio_steps_to_pingpong_rate': (steps / run) / pingpong_rate, 'target_ratio': 0.6,
-            'state_decimation': decimation}
+            'state_decimation': decimation, 'hot_path': hot_path}
 
 
-def bench_realtime(quick: bool, domain: int, decimation: int = 1) -> dict:
+def bench_realtime(quick: bool, domain: int, decimation: int = 1,
+                   hot_path: str = 'python') -> dict:
     e = Env(domain)
     dur = 3.0 if quick else 10.0
     try:
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER)], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
-                 '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}'],
-                'controller')
+                 '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}',
+                 '-p', f'hot_path:={hot_path}'], 'controller')
         time.sleep(3.0)
         plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
                          '-p', 'mode:=realtime', '-p', f'duration:={dur}'], 'plant')
@@ -274,7 +279,48 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1) -> dict:
             'late': s['late'], 'missing': s['missing'], 'steps': s['steps'],
             'state_period_ms': {'median': s['period_median_ms'], 'p99': s['period_p99_ms'],
                                 'max': s['period_max_ms']},
-            'target_percent': 1.0, 'state_decimation': decimation}
+            'target_percent': 1.0, 'state_decimation': decimation, 'hot_path': hot_path}
+
+
+def bench_node_step(quick: bool) -> dict:
+    """The node's step, compiled (engine.c's ibnlf_step_one as the hot path's C thread calls
+    it, timed in C on the steady clock: no ctypes, no Python) beside the numpy step
+    (IblfController.step, the python path's), on the same 1 kHz states of the paper
+    scenario. Target: compiled <= 10 us median."""
+    from ibnlf_ros.core.controller import IblfController
+    from ibnlf_ros.core.kinematics import RRPKinematics
+    from ibnlf_ros.core.supervisor import SupervisorSettings
+    from ibnlf_ros.nodes import rt
+    from ibnlf_ros.offline.engine.one import CompiledModel
+    from ibnlf_ros.scenario import load_scenario
+    out = {}
+    n = 2000 if quick else 20000
+    for name in ('paper', 'general'):
+        sc = load_scenario(name)
+        kin = RRPKinematics()
+        p = sc.controller_params
+        q0 = kin.ik(np.array([0.21, 0.64, 0.84]))
+        k = np.arange(n)[:, None]
+        q = np.ascontiguousarray(q0 + 0.02 * np.sin(1e-3 * k + np.arange(3)))
+        dq = np.ascontiguousarray(0.02 * np.cos(1e-3 * k + np.arange(3)))
+        xd = np.array([0.2, 0.64, 0.84])
+        lib = rt.library()
+        core = CompiledModel(p, kin, lib)
+        m, keep = rt.model_record(core, SupervisorSettings(), 1)
+        ns = np.zeros(n)
+        lib.ibnlf_rt_time_steps(m, n, q.ctypes.data, dq.ctypes.data, xd.ctypes.data, 1e-3,
+                                ns.ctypes.data)
+        ref = IblfController(p, kin)
+        t_np = []
+        for i in range(n):
+            t0 = time.perf_counter()
+            ref.step(q[i], dq[i], xd, np.zeros(3), np.zeros(3), 1e-3)
+            t_np.append(time.perf_counter() - t0)
+        c, py = stats(ns[n // 10:] * 1e-9), stats(t_np[n // 10:])
+        out[name] = {'compiled_step': c, 'numpy_step': py,
+                     'ratio_numpy_to_compiled': py['median_us'] / c['median_us'],
+                     'target_compiled_median_us': 10.0}
+    return out
 
 
 # -- 3 and 4. offline and batched -----------------------------------------------------------
@@ -1026,14 +1072,19 @@ def main(argv=None) -> int:
     ap.add_argument('--quick', action='store_true', help='fewer samples, shorter runs')
     ap.add_argument('--only', nargs='*', default=None,
                     help='core offline fast general pingpong blackout lockstep realtime '
-                    'recorder play analysis memory live (core offline fast general start no ROS '
-                    'node)')
+                    'node_step recorder play analysis memory live (core offline fast general '
+                    'node_step start no ROS node)')
+    ap.add_argument('--hot-path', nargs='+', choices=('python', 'compiled'),
+                    default=['python', 'compiled'],
+                    help='the controller\'s 1 kHz path(s) for realtime, lockstep and blackout '
+                    '(each in the same run; python keeps the old keys, compiled adds '
+                    '<bench>_compiled); default both')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
     want = set(a.only or ['core', 'offline', 'fast', 'general', 'pingpong', 'blackout',
-                          'lockstep', 'realtime', 'recorder', 'play', 'analysis', 'memory',
-                          'live'])
+                          'lockstep', 'realtime', 'node_step', 'recorder', 'play', 'analysis',
+                          'memory', 'live'])
     domain = 150 + os.getpid() % 50
     out = {'date': time.strftime('%Y-%m-%d'), 'host': platform.node(),
            'python': platform.python_version(), 'cpus': os.cpu_count(), 'quick': a.quick,
@@ -1056,17 +1107,28 @@ def main(argv=None) -> int:
         progress('controller node latency and bare ping-pong')
         out['node_latency'] = bench_pingpong(a.quick, domain)
         rate = out['node_latency']['pingpong_rate_hz']
+    paths = a.hot_path
     if 'blackout' in want:
         progress('blackout: worst command gap during parameter sets, references, services')
-        out['blackout'] = bench_blackout(a.quick, domain + 7)
+        for hp in paths:
+            key = 'blackout' if hp == 'python' else f'blackout_{hp}'
+            out[key] = bench_blackout(a.quick, domain + 7, hp)
     if 'lockstep' in want:
         progress('lockstep closed loop')
-        out['lockstep'] = bench_lockstep(a.quick, domain + 1, rate)
-        out['lockstep_decimation_10'] = bench_lockstep(a.quick, domain + 4, rate, 10)
+        for hp in paths:
+            sfx = '' if hp == 'python' else f'_{hp}'
+            out[f'lockstep{sfx}'] = bench_lockstep(a.quick, domain + 1, rate, 1, hp)
+            out[f'lockstep_decimation_10{sfx}'] = bench_lockstep(a.quick, domain + 4, rate, 10,
+                                                                hp)
     if 'realtime' in want:
         progress('realtime mode at 1 kHz')
-        out['realtime'] = bench_realtime(a.quick, domain + 2)
-        out['realtime_decimation_10'] = bench_realtime(a.quick, domain + 6, 10)
+        for hp in paths:
+            sfx = '' if hp == 'python' else f'_{hp}'
+            out[f'realtime{sfx}'] = bench_realtime(a.quick, domain + 2, 1, hp)
+            out[f'realtime_decimation_10{sfx}'] = bench_realtime(a.quick, domain + 6, 10, hp)
+    if 'node_step' in want:
+        progress('the node step: compiled (C) beside numpy')
+        out['node_step'] = bench_node_step(a.quick)
 
     if 'recorder' in want:
         progress('recorder')

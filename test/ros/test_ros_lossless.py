@@ -13,7 +13,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 from rosutil import Procs, plant_summary, spin_until
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.usefixtures("hot_path")]
 NS = '/ibnlf_controller'
 STATE_TOPICS = ('task_position', 'task_reference', 'tracking_error', 'velocity_error',
                 'task_force', 'weight_norms', 'robust_gains', 'barrier_margin')

@@ -19,7 +19,7 @@ from test_ros_controller import JOINTS, Q0, Rig, _dparam, freeze
 
 from ibnlf_ros.nodes.conversions import command_stamp, stamp_ns
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures("hot_path")]
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.core.weights import load_into, read_weights, write_weights
 from ibnlf_ros.params.controller import controller_params_from, weights_identity
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures("hot_path")]
 VALUES = {'effort_limit': [1000.0] * 3}
 X_REF = [0.2, 0.9, 0.8]
 DQ = (0.3, -0.2, 0.1)

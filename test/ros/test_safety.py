@@ -19,7 +19,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from ibnlf_ros.nodes.conversions import command_msg, stamp_ns, trajectory_to_msg
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros, pytest.mark.usefixtures("hot_path")]
 PAPER = str(ROOT / 'config' / 'scenarios' / 'paper.yaml')
 WARN, ERROR = DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
