@@ -106,6 +106,8 @@ class CompiledPath:
                     f'already; expected fewer than 200 (send one that replaces them)')
         if not self.hp.add_reference(start_ns, traj, peak):
             return 'the hot path has 256 references waiting for the next sample; expected fewer'
+        # judged from now on: a kc must hold against it before its first sample too
+        self.node._ref_peak = self.peak()
         return None
 
     def peak(self):
