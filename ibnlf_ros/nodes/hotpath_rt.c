@@ -846,6 +846,11 @@ int ibnlf_rt_add_reference(Rt *rt, RtTraj *tr)
 int ibnlf_rt_request(Rt *rt, unsigned req, double wait_s)
 {
     atomic_fetch_and(&rt->done, ~req);
+    /* the latest of freeze / thaw wins, as the python path's inbox */
+    if (req & R_FREEZE)
+        atomic_fetch_and(&rt->requests, ~(unsigned)R_THAW);
+    if (req & R_THAW)
+        atomic_fetch_and(&rt->requests, ~(unsigned)R_FREEZE);
     atomic_fetch_or(&rt->requests, req);
     ibnlf_rt_wake(rt);
     if (wait_s <= 0.0)
