@@ -642,8 +642,11 @@ class ControllerNode(LifecycleNode):
             self.get_logger().warning(response.message)
             return response
         W, p_hat = state
+        # the compiled path's own count at the copy: its records reach self.samples only at
+        # the next drain (every 10 ms), so self.samples can lag the copy by a few samples
+        samples = self.rt.hp.counter(9) if self.rt is not None else self.samples
         info = {'source': 'ibnlf_controller ~/save_weights',
-                'node': self.get_fully_qualified_name(), 'samples': self.samples,
+                'node': self.get_fully_qualified_name(), 'samples': samples,
                 'weights_file_at_configure': self._weights_source,
                 'saved_at': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
         try:
@@ -656,7 +659,7 @@ class ControllerNode(LifecycleNode):
         response.success = True
         response.message = (f'saved W_hat ({W.shape[0]} x {W.shape[1]}, |W_hat| per axis '
                             f'{np.linalg.norm(W, axis=1).round(6).tolist()}) and p_hat '
-                            f'{p_hat.round(6).tolist()} after {self.samples} samples to '
+                            f'{p_hat.round(6).tolist()} after {samples} samples to '
                             f'{path}')
         self.get_logger().info(response.message)
         return response

@@ -118,6 +118,8 @@ typedef struct {
     _Atomic i64 retired[RETIRED];  /* ids of trajectories (>0) and models (<0) handed back */
     _Atomic i64 ret_head, ret_tail;
     _Atomic i64 ignored, taken, published, current_gen, errors;
+    _Atomic i64 stepped;          /* commands that answered a state (Python's samples) */
+    _Atomic i64 snap_stepped;     /* stepped when ~/save_weights' copy was taken */
     pthread_mutex_t mu;
     pthread_cond_t cv;            /* requests served */
     char error[1100];
@@ -420,6 +422,7 @@ static void pick_up(Rt *rt)
             memcpy(m->snap_W, m->W, sizeof(double) * 3 * (size_t)m->nodes);
             memcpy(m->snap_p, m->p_hat, sizeof(double) * 3);
         }
+        atomic_store(&rt->snap_stepped, atomic_load(&rt->stepped));
         served |= R_SNAPSHOT;
     }
     if (req & R_DEACTIVATE) {
@@ -608,6 +611,7 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
     snprintf(label, sizeof label, "stamp=%lld", (long long)stamp);
     memcpy(rt->last_cmd, tau, sizeof tau);
     publish(rt, tau, label);
+    atomic_fetch_add(&rt->stepped, 1);
     if (r != NULL) {
         r->kind = K_STEP;
         r->stamp_ns = stamp;
@@ -895,6 +899,7 @@ i64 ibnlf_rt_retired(Rt *rt, i64 *out, i64 max)
 }
 
 /* counters: 0 dropped records, 1 ignored states, 2 taken, 3 published, 4 current model gen,
+ * 8 commands that answered a state, 9 that count when ~/save_weights' copy was taken,
  * 5 errors, 6 running, 7 the command's matched subscriptions */
 i64 ibnlf_rt_counter(Rt *rt, i64 which)
 {
@@ -906,6 +911,8 @@ i64 ibnlf_rt_counter(Rt *rt, i64 which)
     case 4: return atomic_load(&rt->current_gen);
     case 5: return atomic_load(&rt->errors);
     case 6: return rt->running;
+    case 8: return atomic_load(&rt->stepped);
+    case 9: return atomic_load(&rt->snap_stepped);
     case 7: {
         size_t n = 0;
         if (rcl_publisher_get_subscription_count(&rt->pub, &n) != RCL_RET_OK) {
