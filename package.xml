@@ -15,6 +15,12 @@
   <!-- Every key resolves with rosdep install (the command is in the README; checked
        against ros/rosdistro rosdep/*.yaml, August 2026); see the README, "On a real ROS 2
        Jazzy install". -->
+  <!-- hot_path: compiled (ibnlf_ros/nodes/hotpath_rt.c) is compiled at build time against
+       rcl and the C message types of these packages (a failed build only warns: the python
+       hot path needs none of it) -->
+  <build_depend>rcl</build_depend>
+  <build_depend>sensor_msgs</build_depend>
+  <build_depend>std_msgs</build_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>

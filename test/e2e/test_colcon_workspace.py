@@ -20,7 +20,7 @@ ROSDEP_KEYS = {'python3-numpy', 'python3-yaml', 'python3-matplotlib', 'python3-r
 ROS_PACKAGES = {'rclpy', 'builtin_interfaces', 'rcl_interfaces', 'lifecycle_msgs', 'std_msgs',
                 'std_srvs', 'sensor_msgs', 'geometry_msgs', 'trajectory_msgs',
                 'diagnostic_msgs', 'rosgraph_msgs', 'ament_index_python', 'launch',
-                'launch_ros', 'visualization_msgs', 'pinocchio', 'example-robot-data'}
+                'launch_ros', 'visualization_msgs', 'pinocchio', 'example-robot-data', 'rcl'}
 MISSING_KEYS = {'python3-mcap-pip', 'python3-mcap-ros2-support-pip', 'python3-mpmath'}
 # what `colcon test` runs in the workspace: quick, and it needs the installed package
 SUBSET = 'found_through_the_environment or ament_index_finds or answer_help'
