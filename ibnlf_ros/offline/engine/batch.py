@@ -45,7 +45,6 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ibnlf_ros.core import saturation
 from ibnlf_ros.core.kinematics import make_kinematics
 from ibnlf_ros.core.rbf import RBFNetwork
 from ibnlf_ros.core.structured import StructuredBasis
@@ -53,6 +52,7 @@ from sim_plant.config import PlantConfig
 from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
 from ..summary import RunSummary
+from .one import params_record
 
 __all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
            'factor_centres', 'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
@@ -178,18 +178,7 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
             n_joints=lay.n_joints, factors=lay.factors, size=lay.size)
         net, scale = None, np.zeros(12)         # input_scale: the RBF's only
         s_row = sum(lay.lattice) + lay.factors    # S_prev: the factors S is rebuilt from
-    b_decel, b_gain, b_zone, b_stiff = saturation.brake_parameters(p.effort_limit,
-                                                                   p.safety_mass, p.kc)
-    r_min, k_decel, k_gain, k_stiff = saturation.keep_out_parameters(p.effort_limit,
-                                                                     p.safety_mass, kin.l1)
-    params = clib.IblfParams.of(
-        kc=p.kc, kz=p.kz, kw=p.kw, gamma=p.gamma, sigma=p.sigma, sigma_p=p.sigma_p,
-        delta=p.delta, effort_limit=p.effort_limit, brake_zone=b_zone,
-        brake_stiffness=b_stiff, brake_decel=b_decel, brake_gain=b_gain, keep_r_min=r_min,
-        keep_decel=k_decel, keep_gain=k_gain, keep_stiffness=k_stiff,
-        keep_zone=saturation.KEEP_OUT_ZONE, spin_speed=saturation.spin_speed(p.effort_limit),
-        spin_gain=saturation.SPIN_GAIN, max_adaptation_dt=p.max_adaptation_dt,
-        input_scale=scale)
+    params = params_record(p, kin, scale)     # the controller's record, as the node's
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))
     steps = int(round(sc.duration / cfg.dt))
