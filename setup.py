@@ -11,6 +11,7 @@ from setuptools.command.develop import develop
 package_name = 'ibnlf_ros'
 ENGINE = Path(__file__).resolve().parent / 'ibnlf_ros' / 'offline' / 'engine'
 NODES = Path(__file__).resolve().parent / 'ibnlf_ros' / 'nodes'
+PLANT = Path(__file__).resolve().parent / 'sim_plant'
 
 
 def _build_engine(dest: Path, warn) -> None:
@@ -37,6 +38,15 @@ def _build_engine(dest: Path, warn) -> None:
         warn(f'the compiled hot path (hot_path compiled) was not built: {exc}')
     else:
         print(f'built the compiled hot path: {built}')
+    # the simulated plant's (plant hot_path compiled): the same engine.c's arm on rcl
+    try:
+        built = rtb.build_packaged(Path(dest).parents[2] / 'sim_plant', ENGINE / 'engine.c',
+                                   PLANT / 'plant_rt.c', rtb.PLANT_PACKAGED_NAME,
+                                   rtb.PLANT_LIBS)
+    except rtb.BuildError as exc:
+        warn(f'the compiled plant (plant hot_path compiled) was not built: {exc}')
+    else:
+        print(f'built the compiled plant: {built}')
 
 
 class BuildPy(build_py):
@@ -57,6 +67,7 @@ setup(
     packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
     package_data={'ibnlf_ros.offline.engine': ['engine.c'],    # BuildPy compiles it
                   'ibnlf_ros.nodes': ['hotpath_rt.c'],
+                  'sim_plant': ['plant_rt.c'],
                   'ibnlf_ros.live': ['SceneUpdate.json']},
     cmdclass={'build_py': BuildPy, 'develop': Develop},
     data_files=[

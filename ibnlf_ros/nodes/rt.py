@@ -95,24 +95,10 @@ def library() -> ctypes.CDLL:
     if _LIB is not None:
         return _LIB
     try:
-        source = rt_build.sources(clib.SOURCE, SOURCE)
+        path = rt_build.library_path(clib.SOURCE, SOURCE, PACKAGED, clib.cache_dir(),
+                                     'ibnlf-hotpath')
     except rt_build.BuildError as exc:
         raise HotPathUnavailable(str(exc)) from None
-    prefix = ros_prefix()
-    key = rt_build.key(source, prefix)
-    path = None
-    try:
-        if PACKAGED.with_suffix('.key').read_text().strip() == key and PACKAGED.is_file():
-            path = PACKAGED
-    except OSError:
-        pass
-    if path is None:
-        path = clib.cache_dir() / f'ibnlf-hotpath-{key[:20]}.so'
-        if not path.is_file():
-            try:
-                rt_build.build(clib.SOURCE, SOURCE, prefix, path)
-            except rt_build.BuildError as exc:
-                raise HotPathUnavailable(str(exc)) from None
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:

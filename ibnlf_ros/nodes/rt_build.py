@@ -1,7 +1,9 @@
-"""Building the compiled hot path (``hotpath_rt.c`` + the C engine's ``engine.c``) against
-rcl: the ROS prefix, the command, the key and an atomic build. Standard library only:
-``setup.py`` loads this file directly (the package is not importable while it builds), and
-``rt.py`` uses it at run time. See rt.py's docstring.
+"""Building the compiled hot paths against rcl: the controller's (``hotpath_rt.c``) and the
+simulated plant's (``sim_plant/plant_rt.c``), each one translation unit that #includes the C
+engine's ``engine.c``. The ROS prefix, the command, the key, an atomic build and where the
+library is found (``library_path``). Standard library only: ``setup.py`` loads this file
+directly (the package is not importable while it builds), and ``rt.py`` and
+``sim_plant/compiled.py`` use it at run time. See rt.py's docstring.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ['BuildError', 'ros_prefix', 'key', 'build', 'build_packaged', 'FLAGS', 'LIBS',
-           'PACKAGED_NAME', 'compiler']
+__all__ = ['BuildError', 'ros_prefix', 'key', 'build', 'build_packaged', 'library_path',
+           'FLAGS', 'LIBS', 'PLANT_LIBS', 'PACKAGED_NAME', 'PLANT_PACKAGED_NAME', 'compiler']
 
 FLAGS = ('-O2', '-shared', '-fPIC', '-ffp-contract=off', '-pthread')
 LIBS = ('-lrcl', '-lrcutils', '-lrmw', '-lrosidl_runtime_c',
@@ -23,6 +25,14 @@ LIBS = ('-lrcl', '-lrcutils', '-lrmw', '-lrosidl_runtime_c',
         '-lstd_msgs__rosidl_typesupport_c', '-lstd_msgs__rosidl_generator_c', '-lm')
 HEADER = Path('include') / 'rcl' / 'rcl' / 'rcl.h'
 PACKAGED_NAME = 'libibnlf_hotpath.so'
+# the plant's: /joint_states, /clock and ~/end_effector out, the commands in
+PLANT_LIBS = ('-lrcl', '-lrcutils', '-lrmw', '-lrosidl_runtime_c',
+              '-lsensor_msgs__rosidl_typesupport_c', '-lsensor_msgs__rosidl_generator_c',
+              '-lstd_msgs__rosidl_typesupport_c', '-lstd_msgs__rosidl_generator_c',
+              '-lrosgraph_msgs__rosidl_typesupport_c', '-lrosgraph_msgs__rosidl_generator_c',
+              '-lgeometry_msgs__rosidl_typesupport_c', '-lgeometry_msgs__rosidl_generator_c',
+              '-lbuiltin_interfaces__rosidl_generator_c', '-lm')
+PLANT_PACKAGED_NAME = 'libibnlf_plant.so'
 
 
 class BuildError(RuntimeError):
@@ -73,15 +83,16 @@ def sources(engine_c: Path, hotpath_c: Path) -> bytes:
                          f'{hotpath_c} and {engine_c}') from None
 
 
-def key(source: bytes, prefix: Path) -> str:
+def key(source: bytes, prefix: Path, libs: tuple = LIBS) -> str:
     h = hashlib.sha256(source)
     cc = compiler()
     h.update('\0'.join((cc, shutil.which(cc) or '', os.uname().machine, str(prefix),
-                        sys.platform) + FLAGS + LIBS).encode())
+                        sys.platform) + FLAGS + tuple(libs)).encode())
     return h.hexdigest()
 
 
-def build(engine_c: Path, hotpath_c: Path, prefix: Path, target: Path) -> Path:
+def build(engine_c: Path, hotpath_c: Path, prefix: Path, target: Path,
+          libs: tuple = LIBS) -> Path:
     """Compile into ``target`` atomically (temporary file + rename)."""
     cc = _find_compiler()
     target = Path(target)
@@ -95,7 +106,7 @@ def build(engine_c: Path, hotpath_c: Path, prefix: Path, target: Path) -> Path:
     inc = sorted(str(d) for d in (prefix / 'include').iterdir() if d.is_dir())
     lib = str(prefix / 'lib')
     cmd = [cc, *FLAGS, f'-I{Path(engine_c).parent}', *[f'-I{d}' for d in inc], '-o', tmp,
-           str(hotpath_c), f'-L{lib}', f'-Wl,-rpath,{lib}', '-Wl,--disable-new-dtags', *LIBS]
+           str(hotpath_c), f'-L{lib}', f'-Wl,-rpath,{lib}', '-Wl,--disable-new-dtags', *libs]
     try:
         try:
             r = subprocess.run(cmd, capture_output=True, text=True)
@@ -112,9 +123,29 @@ def build(engine_c: Path, hotpath_c: Path, prefix: Path, target: Path) -> Path:
     return target
 
 
-def build_packaged(dest: Path, engine_c: Path, hotpath_c: Path) -> Path:
-    """Build ``PACKAGED_NAME`` into ``dest`` with its key file (setup.py's build)."""
+def build_packaged(dest: Path, engine_c: Path, hotpath_c: Path, name: str = PACKAGED_NAME,
+                   libs: tuple = LIBS) -> Path:
+    """Build ``name`` into ``dest`` with its key file (setup.py's build)."""
     source, prefix = sources(engine_c, hotpath_c), ros_prefix()
-    target = build(engine_c, hotpath_c, prefix, Path(dest) / PACKAGED_NAME)
-    target.with_suffix('.key').write_text(key(source, prefix) + '\n')
+    target = build(engine_c, hotpath_c, prefix, Path(dest) / name, libs)
+    target.with_suffix('.key').write_text(key(source, prefix, libs) + '\n')
     return target
+
+
+def library_path(engine_c: Path, source_c: Path, packaged: Path, cache: Path, stem: str,
+                 libs: tuple = LIBS) -> Path:
+    """The library of ``source_c`` (+ ``engine_c``): ``packaged`` when its key file matches
+    these sources, compiler, flags and ROS prefix, else ``cache/<stem>-<key>.so``, built
+    there first when missing. BuildError names what is missing."""
+    source = sources(engine_c, source_c)
+    prefix = ros_prefix()
+    k = key(source, prefix, libs)
+    try:
+        if packaged.with_suffix('.key').read_text().strip() == k and packaged.is_file():
+            return packaged
+    except OSError:
+        pass
+    path = Path(cache) / f'{stem}-{k[:20]}.so'
+    if not path.is_file():
+        build(engine_c, source_c, prefix, path, libs)
+    return path
