@@ -19,6 +19,11 @@
 
 At ``duration`` (if > 0) the node prints a JSON summary line and exits with status 0. A
 diverging state stops it with status 1 and a message naming the time and state.
+
+``hot_path: compiled`` (sim_plant/compiled.py, plant_rt.c): the same loop, rule by rule, in
+a C thread on this node's rcl handle; this node then creates none of the fast topics' Python
+entities and keeps the start check, the diagnostics, the log lines and the summary, read
+from the thread's counters and rings (``_poll``).
 """
 
 from __future__ import annotations
@@ -52,6 +57,9 @@ from ibnlf_ros.params.ros import declare_schema, read_schema
 from .arm import SimulatedArm
 from .config import PLANT_NODE, PLANT_SCHEMA, PlantConfig
 from .dynamics import PlantDivergedError
+from .integrator import check_state
+
+POLL_PERIOD = 0.01          # [s] hot_path compiled: the main thread reads the C thread this often
 
 __all__ = ['PlantNode', 'main']
 
@@ -79,17 +87,23 @@ class PlantNode(Node):
         self.start_delay = float(values['start_delay'])
         self._ready_since = None
         self.joints = self.cfg.joints
-        # lockstep is lossless (KEEP_ALL: see hotpath.LOSSLESS_QOS); realtime never blocks
-        qos = LOSSLESS_QOS if self.cfg.mode == 'lockstep' else HIGH_RATE_DEPTH
-        self.state_pub = self.create_publisher(JointState, '/joint_states', qos)
-        quiet = PublisherEventCallbacks(use_default_callbacks=False)   # fewer waitables
-        self.clock_pub = self.create_publisher(Clock, '/clock', qos, event_callbacks=quiet)
-        self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', qos,
-                                            event_callbacks=quiet)
+        # hot_path compiled: the commands, the integration and the fast topics in a C thread
+        self.rt = None
+        self.hot_path, why = self._choose_hot_path(values['hot_path'])
+        self.state_pub = self.clock_pub = self.ee_pub = self.cmd_sub = None
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.loop = DirectLoop(self, executor)
-        self.cmd_sub = self.loop.subscribe(Float64MultiArray, '/effort_controller/commands',
-                                           self._on_command, 10)
+        if self.rt is None:
+            # lockstep is lossless (KEEP_ALL: see hotpath.LOSSLESS_QOS); realtime never blocks
+            qos = LOSSLESS_QOS if self.cfg.mode == 'lockstep' else HIGH_RATE_DEPTH
+            self.state_pub = self.create_publisher(JointState, '/joint_states', qos)
+            quiet = PublisherEventCallbacks(use_default_callbacks=False)   # fewer waitables
+            self.clock_pub = self.create_publisher(Clock, '/clock', qos, event_callbacks=quiet)
+            self.ee_pub = self.create_publisher(PointStamped, '~/end_effector', qos,
+                                                event_callbacks=quiet)
+            self.cmd_sub = self.loop.subscribe(Float64MultiArray,
+                                               '/effort_controller/commands',
+                                               self._on_command, 10)
         self.stats = dict(steps=0, bad_commands=0, stale_answers=0, fault_commands=0,
                           foreign_commands=0, missing=0, late=0, timeouts=0, resent_states=0,
                           dropped_states=0, dropped_commands=0, publish_waits=0,
@@ -107,11 +121,33 @@ class PlantNode(Node):
         self.exit_code = 0
         self._last_tick = None
         self.loop.periodic(0.05, self._try_start)
-        if self.cfg.mode == 'lockstep':
+        if self.rt is not None:
+            self.loop.periodic(POLL_PERIOD, self._poll)
+        elif self.cfg.mode == 'lockstep':
             self.loop.periodic(max(self.cfg.command_timeout / 4, 0.01), self._check_timeout)
         self.loop.periodic(1.0, self._publish_diagnostics)
+        if values['hot_path'] == 'auto' and self.rt is None:
+            self.get_logger().info(f'hot_path auto: python, because {why}')
         self.get_logger().info(f'{self.cfg.mode} plant, dt {self.cfg.dt:g} s, {self.cfg.substeps} '
-                               f'RK4 substeps, q0 {self.arm.q.tolist()}')
+                               f'RK4 substeps, q0 {self.arm.q.tolist()}, hot_path '
+                               f'{self.hot_path}')
+
+    def _choose_hot_path(self, asked: str) -> tuple[str, str]:
+        """('python' or 'compiled', why); the C thread created for compiled. StartupError
+        when compiled was asked for and cannot run here."""
+        if asked == 'python':
+            return 'python', 'hot_path python'
+        from . import compiled
+        kind, why = compiled.choose(self.cfg, asked)
+        if kind == 'compiled':
+            try:
+                self.rt = compiled.CompiledPlant(self, self.cfg, self.arm.q, self.arm.dq,
+                                                 self.frame_id)
+            except compiled.PlantUnavailable as exc:
+                kind, why = ('python' if asked == 'auto' else 'error'), str(exc)
+        if kind == 'error':
+            raise StartupError(f'plant: hot_path {asked} cannot run here: {why}')
+        return kind, why
 
     # -- start: wait for the controller (lockstep) -----------------------------------------
     def _try_start(self) -> None:
@@ -121,10 +157,14 @@ class PlantNode(Node):
         # has seen it, so every topic must be matched before the first state, or its first
         # samples go to nobody. The same for the commands: a controller's writer in the graph
         # but not matched yet would answer the first state to nobody (a command_timeout lost)
-        subs = self.state_pub.get_subscription_count()
-        others = min(self.clock_pub.get_subscription_count(),
-                     self.ee_pub.get_subscription_count())
-        pubs = self.cmd_sub.get_publisher_count()
+        if self.rt is not None:
+            subs, others, pubs = self.rt.count(0), min(self.rt.count(1), self.rt.count(2)), \
+                self.rt.count(3)
+        else:
+            subs = self.state_pub.get_subscription_count()
+            others = min(self.clock_pub.get_subscription_count(),
+                         self.ee_pub.get_subscription_count())
+            pubs = self.cmd_sub.get_publisher_count()
         if subs < self.wait_subs or others < self.wait_subs - 1 or \
                 (self.wait_subs > 0 and pubs < 1):
             return
@@ -136,6 +176,9 @@ class PlantNode(Node):
         self._t_first = time.monotonic()
         self.get_logger().info(f'starting: {subs} subscriber(s) on /joint_states, {pubs} '
                                f'command publisher(s)')
+        if self.rt is not None:
+            self.rt.begin()                       # the C thread publishes the first state
+            return
         self._publish_state()
         if self.cfg.mode == 'realtime':
             self.loop.periodic(self.cfg.dt, self._tick)
@@ -301,7 +344,63 @@ class PlantNode(Node):
             self.stats['publish_waits'] += 1
             self.stats['publish_wait_s'] += time.monotonic() - t0
 
+    # -- hot_path compiled: the C thread's counters, rings and end ------------------------
+    def _sync(self) -> None:
+        """The C thread's counters into ``stats`` and its sample index into ``arm``."""
+        if self.rt is not None and self.rt.h is not None:
+            self.stats.update(self.rt.stats())
+            self.arm.step_index = self.rt.step_index
+            self._periods.extend(self.rt.periods().tolist())
+
+    def _poll(self) -> None:
+        """Every POLL_PERIOD in the main thread: the thread's log events, and its end."""
+        if self._finished or self.rt is None:
+            return
+        from . import compiled as c
+        self._sync()
+        for e in self.rt.events():
+            t = e.k * self.cfg.dt
+            if e.kind == c.E_BAD:
+                data = list(e.v[:min(e.n, 16)])
+                more = f' (and {e.n - 16} more)' if e.n > 16 else ''
+                self.get_logger().warning(f'command ignored: expected {self.cfg.n} finite '
+                                          f'efforts in the joints order {self.joints}, got '
+                                          f'{data}{more}', throttle_duration_sec=1.0)
+            elif e.kind == c.E_TIMEOUT:
+                self.get_logger().error(
+                    f'no command answered the state at t = {t:.6f} s within '
+                    f'{self.cfg.command_timeout:g} s: is the controller running? Not '
+                    'integrating; sending the state again')
+                self._publish_diagnostics(missing=True)
+            elif e.kind == c.E_PUBLISH_WAIT:
+                topic = self.resolve_topic_name(c.TOPICS[e.topic])
+                self.get_logger().warning(
+                    f'a subscriber of {topic} has not acknowledged the last 5,000 samples (a '
+                    f'stalled recorder?): the simulation waits at t = {t:.6f} s, nothing is '
+                    'lost', throttle_duration_sec=5.0)
+        status = self.rt.status
+        if status == c.S_DONE:
+            self._finish()
+        elif status == c.S_DIVERGED:
+            q, dq = self.rt.diverged()
+            try:
+                check_state(self.arm.t, q, dq)
+                text = f'plant state diverged at t = {self.arm.t:.6f} s'   # not reached
+            except PlantDivergedError as exc:
+                text = str(exc)
+            self.get_logger().error(text)
+            print(f'plant: {text}', file=sys.stderr, flush=True)
+            self.exit_code = 1
+            self._finish()
+        elif status == c.S_FAILED:
+            text = f'the compiled plant stopped: {self.rt.error()}'
+            self.get_logger().error(text)
+            print(f'plant: {text}', file=sys.stderr, flush=True)
+            self.exit_code = 1
+            self._finish()
+
     def summary(self) -> dict:
+        self._sync()
         per = np.array(self._periods) if self._periods else np.zeros(1)
         steps = max(self.stats['steps'], 1)
         run_wall = time.monotonic() - self._t_first if self._t_first else 0.0
@@ -323,8 +422,13 @@ class PlantNode(Node):
         self._waiting_since = None
         if self.cfg.mode == 'lockstep':
             t0 = time.monotonic()
-            for pub in (self.state_pub, self.clock_pub, self.ee_pub):
-                while not pub.wait_for_all_acked(Duration(nanoseconds=100_000_000)):
+            if self.rt is not None:
+                waits = [lambda i=i: self.rt.wait_acked(i, 0.1) for i in range(3)]
+            else:
+                waits = [lambda p=p: p.wait_for_all_acked(Duration(nanoseconds=100_000_000))
+                         for p in (self.state_pub, self.clock_pub, self.ee_pub)]
+            for acked in waits:
+                while not acked():
                     if stop_requested() or time.monotonic() - t0 > 30.0:
                         break
             self.stats['final_ack_wait_s'] = time.monotonic() - t0
@@ -337,9 +441,17 @@ class PlantNode(Node):
             print('plant summary: ' + json.dumps(self.summary()), flush=True)
 
     def on_stop(self) -> None:
+        if self.rt is not None:
+            self.rt.stop()                        # joined: its counters are final
         self._print_summary()
 
+    def destroy_node(self):
+        if self.rt is not None:
+            self.rt.destroy()
+        return super().destroy_node()
+
     def _publish_diagnostics(self, missing: bool = False) -> None:
+        self._sync()
         level = DiagnosticStatus.OK
         msg = f'{self.cfg.mode}: t = {self.arm.t:.3f} s'
         if missing:

@@ -54,6 +54,9 @@ _domains = itertools.count((os.getpid() * 7) % _SLICE)
 # hot_path of every controller Procs starts (None: the node's default); the ``hot_path``
 # fixture of test/ros/conftest.py sets it for the tests that run on both paths
 HOT_PATH: str | None = None
+# hot_path of every plant Procs starts (None: the node's default, or what the test passes);
+# the ``plant_hot_path`` fixture of test/ros/conftest.py sets it
+PLANT_HOT_PATH: str | None = None
 
 
 def require_install() -> None:
@@ -97,6 +100,8 @@ class Procs:
         require_install()
         if exe == 'controller' and HOT_PATH:     # the ``hot_path`` fixture (ros/conftest.py)
             args = (*args, '--ros-args', '-p', f'hot_path:={HOT_PATH}')
+        if exe == 'plant' and PLANT_HOT_PATH:    # the ``plant_hot_path`` fixture
+            args = (*args, '--ros-args', '-p', f'hot_path:={PLANT_HOT_PATH}')
         log = open(self.tmp / f'{name}.log', 'w')
         p = subprocess.Popen([str(LIB / exe), *args], stdout=log, stderr=subprocess.STDOUT,
                              env=self.env, start_new_session=True, **kw)

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import rosutil
 from diagnostic_msgs.msg import DiagnosticStatus
 from repo import ROOT
 from rosutil import Procs, plant_summary, spin_until
@@ -142,14 +143,17 @@ def test_row_the_node_survives_a_burst_of_bad_messages(rig):
 
 
 class PlantRig:
-    """A lockstep plant and a test node playing the controller."""
+    """A lockstep plant and a test node playing the controller. There is no controller
+    here: the module's ``hot_path`` parametrisation runs the plant's own loop on each path
+    (python, and compiled: sim_plant/plant_rt.c), so every plant row holds on both."""
 
     def __init__(self, ros, tmp_path, *params):
         self.ros = ros
         self.procs = Procs(tmp_path, ros.domain)
         # no scenario file: a node's section would beat these -p overrides; the defaults are
         # the paper's arm anyway
-        args = ['--ros-args', '-p', 'command_timeout:=0.5']
+        args = ['--ros-args', '-p', 'command_timeout:=0.5', '-p',
+                f'hot_path:={rosutil.HOT_PATH or "python"}']
         for p in params:
             args += ['-p', p]
         self.states = []
