@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+import rosutil
 from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 from rosutil import Procs, plant_summary, spin_until
@@ -58,7 +59,9 @@ def test_a_recorder_stopped_for_300ms_mid_run_loses_nothing_silently(ros, tmp_pa
                    'the recorder to be matched on every controller output')
         plant = procs.start('plant', 'plant', '--ros-args', '--params-file', scenario,
                             '-p', 'duration:=3.0', '-p', 'wait_for_subscribers:=2',
-                            '-p', 'start_delay:=2.0')
+                            '-p', 'start_delay:=2.0',
+                            # the plant's loop on the controller's path: both C, or neither
+                            '-p', f'hot_path:={rosutil.HOT_PATH or "python"}')
         sim = [0.0]
         n.create_subscription(Clock, '/clock', lambda m: sim.__setitem__(
             0, m.clock.sec + 1e-9 * m.clock.nanosec), 10)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import rosutil
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.msg import ParameterEvent
@@ -49,6 +50,8 @@ def _spin(ros, seconds):
 def test_each_executable_is_one_node_and_remaps_rename_it(ros, tmp_path, exe, default, extra):
     procs = Procs(tmp_path, ros.domain)
     pre = ['-o', str(tmp_path / 'bag')] if extra is None else []
+    if exe == 'plant':           # the plant's own loop on the module's hot_path as well
+        extra = [*extra, '-p', f'hot_path:={rosutil.HOT_PATH or "python"}']
     try:
         procs.start(exe, exe, *pre, '--ros-args', *(extra or []),
                     '-r', '__node:=renamed', '-r', '__ns:=/arm')
@@ -56,6 +59,10 @@ def test_each_executable_is_one_node_and_remaps_rename_it(ros, tmp_path, exe, de
         _spin(ros, 1.0)                       # a twin would have appeared by now
         mine = {n for n in _nodes(ros) if n != '/ibnlf_test'}
         assert mine == {'/arm/renamed'}, f'{exe} shows {mine}'
+        if exe == 'plant':       # ~/end_effector resolves on the renamed node (C or rclpy)
+            pubs = ros.node.get_publisher_names_and_types_by_node('renamed', '/arm')
+            assert {'/arm/renamed/end_effector', '/joint_states', '/clock'} <= \
+                {name for name, _ in pubs}, pubs
         # parameter introspection answers (a twin without services made it time out)
         client = ros.node.create_client(ListParameters, '/arm/renamed/list_parameters')
         res = call_service(ros.executor, client, ListParameters.Request())
@@ -122,7 +129,8 @@ def test_the_plant_exits_0_on_sigint_and_sigterm_and_prints_its_summary(ros, tmp
         procs = Procs(tmp_path, ros.domain)
         try:
             p = procs.start('plant', 'plant', '--ros-args', '-p', 'mode:=realtime',
-                            '-p', 'wait_for_subscribers:=0')
+                            '-p', 'wait_for_subscribers:=0',
+                            '-p', f'hot_path:={rosutil.HOT_PATH or "python"}')
             # running, not merely started: its loop has begun (on a loaded machine Python's
             # imports alone can take longer than any fixed sleep)
             end = time.monotonic() + 60

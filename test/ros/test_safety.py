@@ -164,6 +164,7 @@ class PlantRig:
         # before that goes to nobody)
         spin_until(ros.executor, lambda: len(self.states) >= 1 and
                    self.cmd.get_subscription_count() >= 1, 30, 'the first state')
+        assert f'hot_path {rosutil.HOT_PATH or "python"}' in self.procs.log('plant')
 
     def send(self, data, step=True, stamp='last', fault=False):
         """Publish a command, by default the answer to the last state (its stamp), and say
