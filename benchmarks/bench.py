@@ -491,8 +491,10 @@ def bench_floors(quick: bool, domain: int) -> dict:
     bare = _rclpy_floor(dur, domain)
     progress('floors: the package, realtime')
     pkg = bench_realtime(quick, domain + 1)
+    progress('floors: the package, realtime, controller and plant compiled')
+    pkg_c = bench_realtime(quick, domain + 2, 1, 'compiled', 'compiled')
     return {'duration_s': dur, 'c_clock_nanosleep_loop': c, 'bare_rclpy_plant_and_echo': bare,
-            'package_realtime': pkg,
+            'package_realtime': pkg, 'package_realtime_compiled': pkg_c,
             'ratio_package_to_bare_rclpy_late': (pkg['late_or_missing_percent'] /
                                                  max(bare['late_or_missing_percent'], 1e-9)),
             'target_percent': 1.0}
@@ -506,7 +508,9 @@ def _rss_mb(pid: int) -> float:
 
 
 def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1,
-                   hot_path: str = 'python') -> dict:
+                   hot_path: str = 'python', plant_hot_path: str = 'python') -> dict:
+    """The demo's wiring in lockstep; ``hot_path`` the controller's 1 kHz path,
+    ``plant_hot_path`` the plant's (python or compiled: sim_plant/plant_rt.c)."""
     e = Env(domain)
     dur = 2.0 if quick else 5.0
     try:
@@ -519,7 +523,7 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
         time.sleep(3.0)
         t0 = time.monotonic()
         plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER), '-p',
-                         f'duration:={dur}'], 'plant')
+                         f'duration:={dur}', '-p', f'hot_path:={plant_hot_path}'], 'plant')
         plant.wait(600)
         wall = time.monotonic() - t0
     finally:
@@ -532,31 +536,57 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
             'steps_per_second': steps / run, 'real_time_factor_at_1khz': dur / run,
             'pingpong_rate_hz': pingpong_rate,
             'ratio_steps_to_pingpong_rate': (steps / run) / pingpong_rate, 'target_ratio': 0.6,
-            'state_decimation': decimation, 'hot_path': hot_path}
+            'state_decimation': decimation, 'hot_path': hot_path,
+            'plant_hot_path': plant_hot_path,
+            'final_ack_wait_s': summary.get('final_ack_wait_s')}
 
 
 def bench_realtime(quick: bool, domain: int, decimation: int = 1,
-                   hot_path: str = 'python') -> dict:
+                   hot_path: str = 'python', plant_hot_path: str = 'python') -> dict:
+    """The realtime 1 kHz closed loop; ``hot_path`` the controller's path, ``plant_hot_path``
+    the plant's. Beside the plant's late/missing counts and tick periods: the gaps between
+    the controller's answers (``command_gap_ms``), from their DDS source timestamps (when the
+    controller published them, not when this process took them), taken by a listener here
+    between the first answer and the plant's exit."""
     e = Env(domain)
     dur = 3.0 if quick else 10.0
+    sent: list[int] = []
+
+    def on_command(msg, info):
+        if msg.layout.dim and msg.layout.dim[0].label.startswith('stamp='):
+            sent.append(info['source_timestamp'])
     try:
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER)], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                  '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}',
                  '-p', f'hot_path:={hot_path}'], 'controller')
         time.sleep(3.0)
-        plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
-                         '-p', 'mode:=realtime', '-p', f'duration:={dur}'], 'plant')
-        plant.wait(600)
+        from std_msgs.msg import Float64MultiArray
+        with _test_node(domain) as (node, ex):
+            node.create_subscription(Float64MultiArray, '/effort_controller/commands',
+                                     on_command, 1000)
+            plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
+                             '-p', 'mode:=realtime', '-p', f'duration:={dur}',
+                             '-p', f'hot_path:={plant_hot_path}'], 'plant')
+            deadline = time.monotonic() + 600
+            while plant.poll() is None and time.monotonic() < deadline:
+                ex.spin_once(timeout_sec=0.05)
+            plant.wait(10)
     finally:
         e.stop_all()
     log = (e.tmp / 'plant.log').read_text()
     s = json.loads(log.split('plant summary: ')[-1].splitlines()[0])
+    gaps = np.diff(np.array(sent, dtype=np.int64)) * 1e-6 if len(sent) > 1 else np.zeros(1)
     return {'duration_s': dur, 'late_or_missing_percent': s['late_or_missing_percent'],
             'late': s['late'], 'missing': s['missing'], 'steps': s['steps'],
+            'stale_answers': s['stale_answers'],
             'state_period_ms': {'median': s['period_median_ms'], 'p99': s['period_p99_ms'],
                                 'max': s['period_max_ms']},
-            'target_percent': 1.0, 'state_decimation': decimation, 'hot_path': hot_path}
+            'command_gap_ms': {'commands': len(sent), 'median': float(np.median(gaps)),
+                               'p99': float(np.percentile(gaps, 99)),
+                               'max': float(np.max(gaps))},
+            'target_percent': 1.0, 'state_decimation': decimation, 'hot_path': hot_path,
+            'plant_hot_path': plant_hot_path}
 
 
 def bench_node_step(quick: bool) -> dict:
@@ -1474,6 +1504,11 @@ def main(argv=None) -> int:
                     help='the controller\'s 1 kHz path(s) for realtime, lockstep and blackout '
                     '(each in the same run; python keeps the old keys, compiled adds '
                     '<bench>_compiled); default both')
+    ap.add_argument('--plant-hot-path', nargs='+', choices=('python', 'compiled'),
+                    default=['python', 'compiled'],
+                    help='the plant\'s 1 kHz loop(s) for realtime and lockstep, with each '
+                    '--hot-path (python keeps the keys above, compiled adds _plant_compiled: '
+                    'realtime_compiled_plant_compiled runs both in C); default both')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
@@ -1520,17 +1555,20 @@ def main(argv=None) -> int:
         out['floors'] = bench_floors(a.quick, domain + 10)
     if 'lockstep' in want:
         progress('lockstep closed loop')
-        for hp in paths:
-            sfx = '' if hp == 'python' else f'_{hp}'
-            out[f'lockstep{sfx}'] = bench_lockstep(a.quick, domain + 1, rate, 1, hp)
+        for hp, pp in [(hp, pp) for hp in paths for pp in a.plant_hot_path]:
+            sfx = ('' if hp == 'python' else f'_{hp}') + \
+                ('' if pp == 'python' else f'_plant_{pp}')
+            out[f'lockstep{sfx}'] = bench_lockstep(a.quick, domain + 1, rate, 1, hp, pp)
             out[f'lockstep_decimation_10{sfx}'] = bench_lockstep(a.quick, domain + 4, rate, 10,
-                                                                hp)
+                                                                hp, pp)
     if 'realtime' in want:
         progress('realtime mode at 1 kHz')
-        for hp in paths:
-            sfx = '' if hp == 'python' else f'_{hp}'
-            out[f'realtime{sfx}'] = bench_realtime(a.quick, domain + 2, 1, hp)
-            out[f'realtime_decimation_10{sfx}'] = bench_realtime(a.quick, domain + 6, 10, hp)
+        for hp, pp in [(hp, pp) for hp in paths for pp in a.plant_hot_path]:
+            sfx = ('' if hp == 'python' else f'_{hp}') + \
+                ('' if pp == 'python' else f'_plant_{pp}')
+            out[f'realtime{sfx}'] = bench_realtime(a.quick, domain + 2, 1, hp, pp)
+            out[f'realtime_decimation_10{sfx}'] = bench_realtime(a.quick, domain + 6, 10, hp,
+                                                                pp)
     if 'node_step' in want:
         progress('the node step: compiled (C) beside numpy')
         out['node_step'] = bench_node_step(a.quick)

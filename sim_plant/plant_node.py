@@ -463,6 +463,15 @@ class PlantNode(Node):
         st = DiagnosticStatus(level=level, name=f'{self.get_name()}: simulation', message=msg,
                               hardware_id='sim_plant')
         st.values = [KeyValue(key=k, value=str(v)) for k, v in self.summary().items()]
+        st.values.append(KeyValue(key='hot_path', value=self.hot_path))
+        if self.rt is not None and self.rt.h is not None:
+            from . import compiled as c
+            # records the C thread's rings had no room for (log events, tick periods) and
+            # rcl errors: 0 unless something is wrong, and never silent
+            for key, which in (('dropped_events', c.C_EVENTS_DROPPED),
+                               ('dropped_periods', c.C_PERIODS_DROPPED),
+                               ('rcl_errors', c.C_ERRORS)):
+                st.values.append(KeyValue(key=key, value=str(self.rt.counter(which))))
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = ns_to_time(self.arm.stamp_ns)
         self.diag_pub.publish(arr)

@@ -146,3 +146,23 @@ def test_labels_are_read_as_command_stamp_reads_them(label):
 def test_random_ascii_labels_are_read_as_command_stamp_reads_them(tail):
     check_label('stamp=' + tail)
     check_label(tail)
+
+
+@pytest.mark.parametrize('change,reason', [
+    ({'noise_position_std': 0.001}, 'noise_position_std 0.001'),
+    ({'noise_velocity_std': 0.02}, 'noise_velocity_std 0.02'),
+])
+def test_compiled_where_it_cannot_run_is_an_error_and_auto_falls_back(change, reason):
+    cfg = PlantConfig(change)
+    kind, why = compiled.choose(cfg, 'compiled')
+    assert kind == 'error' and reason in why and 'expected both 0' in why
+    kind, why = compiled.choose(cfg, 'auto')
+    assert kind == 'python' and reason in why
+    assert compiled.choose(PlantConfig({}), 'auto')[0] == 'compiled'
+    assert compiled.choose(cfg, 'python')[0] == 'python'
+
+
+def test_a_urdf_model_is_not_run_compiled():
+    from types import SimpleNamespace
+    why = compiled.unsupported(SimpleNamespace(model='urdf', n=7, noise=(0.0, 0.0)))
+    assert "model rrp" in why and "'urdf'" in why
