@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 import rosutil
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from repo import ROOT
 from rosutil import Procs, plant_summary, spin_until
 from sensor_msgs.msg import JointState
@@ -226,15 +226,26 @@ def test_row_plant_ignores_and_counts_bad_commands_never_integrating_nan(ros, tm
 
 
 def test_row_plant_reports_a_missing_controller_and_does_not_integrate(ros, tmp_path):
+    diags = []
+    ros.node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 100)
     pr = PlantRig(ros, tmp_path)
+
+    def missing():
+        return [dict((kv.key, kv.value) for kv in st.values) for m in diags for st in m.status
+                if st.level == ERROR and st.message == 'no command for the state at t = '
+                '0.000000 s: controller missing']
     try:
         time.sleep(1.5)
         spin_until(ros.executor, lambda: len(pr.states) >= 2, 30, 'the resent state')
         # the same state again: nothing was integrated with a stale command
         assert pr.states[-1].header.stamp == pr.states[0].header.stamp
         assert list(pr.states[-1].position) == list(pr.states[0].position)
+        spin_until(ros.executor, missing, 30, 'the ERROR diagnostic of the timeout')
     finally:
         pr.procs.stop_all()
+    values = missing()[-1]
+    assert values['hot_path'] == (rosutil.HOT_PATH or 'python')
+    assert int(values['timeouts']) >= 1 and values['steps'] == '0'
     log = pr.procs.log('plant')
     assert 'no command answered the state at t = 0.000000 s within 0.5 s' in log
     assert plant_summary(log)['timeouts'] >= 1
