@@ -8,6 +8,9 @@ foreign, stale and bad commands, command_timeout, divergence) run on both paths 
 test_safety.py (``PlantRig``)."""
 
 import math
+import os
+import signal
+import time
 
 import numpy as np
 import pytest
@@ -176,3 +179,55 @@ def test_compiled_where_unsupported_refuses_and_auto_falls_back(ros, tmp_path, a
                'noise' in log
         assert 'hot_path python' in log
         plant_summary(log)
+
+
+@pytest.mark.slow
+def test_a_reader_stopped_until_the_queue_fills_pauses_the_plant_and_nothing_is_lost(
+        ros, tmp_path, plant_hot_path):
+    """A recorder SIGSTOPped in lockstep until the plant's KEEP_ALL queues (5,000 samples)
+    are full: the publish fails, the plant waits and retries (``publish_waits``,
+    ``publish_wait_s``, the WARN), and after SIGCONT the run goes on to its end with every
+    state in the bag and at the commander."""
+    from test_ros_lossless import _counts
+    procs = Procs(tmp_path, ros.domain)
+    bag = tmp_path / 'bag'
+    c = Commander(ros)
+    steps = 7000
+    try:
+        rec = procs.start('record', 'record', '-o', str(bag))
+        spin_until(ros.executor, lambda: ros.node.count_subscribers('/parameter_events') >= 1,
+                   60, 'the recorder')
+        plant = procs.start('plant', 'plant', '--ros-args', '-p', f'duration:={steps / 1000}',
+                            '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=2.0',
+                            '-p', 'command_timeout:=60.0')
+        spin_until(ros.executor, lambda: len(c.states) >= 200, 120, '200 states')
+        os.kill(rec.pid, signal.SIGSTOP)
+        try:
+            spin_until(ros.executor, lambda: 'has not acknowledged the last 5,000 samples'
+                       in procs.log('plant') or plant.poll() is not None, 300,
+                       'the plant to wait for the stopped recorder')
+            waiting_at = len(c.states)
+        finally:
+            os.kill(rec.pid, signal.SIGCONT)          # never leave it stopped
+        spin_until(ros.executor, lambda: plant.poll() is not None, 300, 'the end of the run')
+        assert plant.returncode == 0, procs.log('plant')[-3000:]
+        time.sleep(1.0)
+        assert procs.stop('record') == 0
+    finally:
+        if procs.procs.get('record') is not None and procs.procs['record'].poll() is None:
+            os.kill(procs.procs['record'].pid, signal.SIGCONT)
+        procs.stop_all()
+        c.close()
+    log = procs.log('plant')
+    assert f'hot_path {plant_hot_path}' in log
+    s = plant_summary(log)
+    assert s['steps'] == steps and s['publish_waits'] >= 1 and s['publish_wait_s'] > 0.0
+    # the pause came mid-run, once 5,000 samples were unacknowledged (Fast DDS acknowledges
+    # on its heartbeat: some sent before the stop may be among them)
+    assert 200 < waiting_at <= 5001 + 200 < steps
+    assert len(c.states) == steps + 1
+    assert [stamp_ns(m.header.stamp) for m in c.states] == [
+        1_000_000 * k for k in range(steps + 1)]
+    counts, _ = _counts(bag)
+    assert {t: counts.get(t, 0) for t in ('/joint_states', '/clock', '/plant/end_effector')} \
+        == {t: steps + 1 for t in ('/joint_states', '/clock', '/plant/end_effector')}
