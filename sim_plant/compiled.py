@@ -71,6 +71,8 @@ def unsupported(cfg) -> str | None:
         return f'the compiled plant runs the RRP arm only (model rrp), got model {cfg.model!r}'
     if cfg.n != 3:
         return f'the compiled plant runs 3 joints, got {cfg.n}'
+    if not cfg.dt * 1e9 < 2.0**62:
+        return f'the compiled plant keeps time in int64 nanoseconds, got dt {cfg.dt!r} s'
     if cfg.noise[0] > 0.0 or cfg.noise[1] > 0.0:
         return (f'the compiled plant has no measurement noise (numpy\'s random stream is not '
                 f'reproduced in C), got noise_position_std {cfg.noise[0]!r} and '
@@ -166,7 +168,8 @@ def spec_of(cfg, q0=None, dq0=None) -> PlantSpec:
     pl = clib.PlantParams.of(m2=dyn.m2, I1=dyn.I1, I2=dyn.I2, l1=dyn.l1, fv=dyn.fv, fc=dyn.fc,
                              eps=dyn.eps, g=dyn.g, dt=cfg.dt, effort_limit=cfg.effort_limit,
                              substeps=int(cfg.substeps))
-    end = round(cfg.duration / cfg.dt) if cfg.duration > 0 else -1
+    # beyond 2**62 samples a run never ends either way (and int64 holds it)
+    end = min(round(cfg.duration / cfg.dt), 2**62) if cfg.duration > 0 else -1
     return PlantSpec(pl=pl, m3=float(np.ravel(dyn.m3)[0]),
                      m3_step=float(np.ravel(stepped.m3)[0]),
                      disturbance=tuple(float(v) for v in cfg.disturbance),

@@ -146,6 +146,18 @@ static void sleep_ns(i64 ns)
     while (nanosleep(&ts, &ts) != 0 && errno == EINTR) {}
 }
 
+/* sleep `seconds`, in slices of at most 50 ms, until then or a stop request */
+static void sleep_unless_stopped(_Atomic int *stop, double seconds)
+{
+    double end = (double)now_ns() * 1e-9 + seconds;
+    while (!atomic_load(stop)) {
+        double left = end - (double)now_ns() * 1e-9;
+        if (left <= 0.0)
+            break;
+        sleep_ns(left < 0.05 ? (i64)(left * 1e9) + 1 : 50000000LL);
+    }
+}
+
 static void set_error(Plant *p, const char *what)
 {
     snprintf(p->error, sizeof p->error, "%s: %s", what, rcl_get_error_string().str);
@@ -365,7 +377,7 @@ static void publish_state(Plant *p)
                 return;
         }
         if (s->state_delay > 0.0)
-            sleep_ns((i64)(s->state_delay * 1e9));
+            sleep_unless_stopped(&p->stop, s->state_delay);
     } else if (n && p->arm.k > 0 && p->arm.k % n == 0) {
         atomic_fetch_add(&p->c[C_DROPPED_STATES], 1);
         return;
@@ -545,11 +557,11 @@ static void *run(void *arg)
     while (!err && running(p)) {
         if (!p->spec.realtime) {
             i64 to = 100000000LL;
-            if (p->waiting) {
-                i64 left = p->waiting_since + (i64)(p->spec.command_timeout * 1e9) + 1
-                           - now_ns();
-                if (left < to)
-                    to = left;
+            if (p->waiting) {            /* in double: a timeout of years must not overflow */
+                double left = p->spec.command_timeout
+                              - (double)(now_ns() - p->waiting_since) * 1e-9;
+                if (left < 0.1)
+                    to = left > 0.0 ? (i64)(left * 1e9) + 1 : 0;
             }
             err = wait_take(p, to);
             if (err || !running(p))
