@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from batch_check import one_equals_batched
 
 from ibnlf_ros.core.controller import IblfController
 from ibnlf_ros.core.errors import ParameterError
@@ -183,23 +184,8 @@ def test_basis_derivatives_against_finite_differences():
 def test_one_robot_step_equals_the_batched_step_and_learns():
     p = controller_params_from({'nn.basis': 'regressor', 'nn.velocity_scale': 3.0,
                                 'gamma': [2000.0] * 3, 'sigma': [1e-5] * 3})
-    one = [IblfController(p) for _ in range(3)]
-    many = IblfController(p, batch=3)
+    many = one_equals_batched(p, seed=8, norms=False)
     assert many.state.W.shape == (3, 3, len(REGRESSOR_FACTORS))
-    rng = np.random.default_rng(8)
-    x0 = np.array([[0.1, 0.8, 0.2], [-0.05, 0.6, -0.4], [0.0, -0.7, 0.5]])
-    for k in range(30):
-        x = x0 + 0.01 * np.sin(0.1 * k)
-        q = KIN.ik(x)
-        dq = rng.normal(size=(3, 3)) * 0.1
-        ref = (x0[0] + [0.0, 0.02, 0.0], [0.0, 0.3, 0.1], [0.0, 0.0, 1.0])
-        tau_b, d_b = many.step(q, dq, *ref, 0.001 if k else 0.0)
-        for i, c in enumerate(one):
-            tau, d = c.step(q[i], dq[i], *ref, 0.001 if k else 0.0)
-            np.testing.assert_allclose(tau, tau_b[i], rtol=1e-12, atol=1e-12)
-    for i, c in enumerate(one):
-        assert np.abs(c.state.W[0]).max() > 0.0
-        np.testing.assert_allclose(c.state.W[0], many.state.W[i], rtol=0, atol=1e-12)
 
 
 def test_refused_for_a_model_it_is_not_derived_for():
@@ -248,24 +234,10 @@ def test_per_axis_bases_represent_F_star_with_one_parameter_vector(basis):
 def test_shared_parameters_one_robot_equals_batched_and_rows_stay_equal():
     p = controller_params_from({'nn.basis': 'regressor_shared', 'nn.velocity_scale': 3.0,
                                 'gamma': [1000.0] * 3, 'sigma': [1e-5] * 3})
-    one = [IblfController(p) for _ in range(3)]
-    many = IblfController(p, batch=3)
-    rng = np.random.default_rng(9)
-    x0 = np.array([[0.1, 0.8, 0.2], [-0.05, 0.6, -0.4], [0.0, -0.7, 0.5]])
-    for k in range(30):
-        q = KIN.ik(x0 + 0.01 * np.sin(0.1 * k))
-        dq = rng.normal(size=(3, 3)) * 0.1
-        ref = (x0[0] + [0.0, 0.02, 0.0], [0.0, 0.3, 0.1], [0.0, 0.0, 1.0])
-        tau_b, _ = many.step(q, dq, *ref, 0.001 if k else 0.0)
-        for i, c in enumerate(one):
-            tau, _ = c.step(q[i], dq[i], *ref, 0.001 if k else 0.0)
-            np.testing.assert_allclose(tau, tau_b[i], rtol=1e-12, atol=1e-12)
+    many = one_equals_batched(p, seed=9, norms=False)
     W = many.state.W
-    assert np.abs(W).max() > 0.0
     np.testing.assert_array_equal(W[:, 0], W[:, 1])      # one theta: the rows are equal
     np.testing.assert_array_equal(W[:, 0], W[:, 2])
-    for i, c in enumerate(one):
-        np.testing.assert_allclose(c.state.W[0], W[i], rtol=0, atol=1e-12)
     st = many.state                             # (R3): -Gamma (sum_i S_i omega_i + sigma W)
     want = -1000.0 * (np.einsum('ni,nil->nl', st.omega, st.S)[:, None, :] + 1e-5 * st.W)
     np.testing.assert_allclose(st.pending_dW(), np.where(st.active[:, None, None], want, 0.0),

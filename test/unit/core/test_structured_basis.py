@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from batch_check import one_equals_batched
 
 from ibnlf_ros.core.controller import IblfController
 from ibnlf_ros.core.kinematics import RRPKinematics
@@ -153,23 +154,7 @@ def test_one_robot_step_equals_the_batched_step():
     p = controller_params_from({'nn.basis': 'structured', 'nn.lattice': [2, 5, 5],
                                 'nn.factor_limit': 3.0, 'gamma': [2000.0] * 3,
                                 'sigma': [1e-5] * 3})
-    one = [IblfController(p) for _ in range(3)]
-    many = IblfController(p, batch=3)
-    rng = np.random.default_rng(8)
-    x0 = np.array([[0.1, 0.8, 0.2], [-0.05, 0.6, -0.4], [0.0, -0.7, 0.5]])
-    for k in range(30):
-        x = x0 + 0.01 * np.sin(0.1 * k)
-        q = KIN.ik(x)
-        dq = rng.normal(size=(3, 3)) * 0.1
-        ref = (x0[0] + [0.0, 0.02, 0.0], [0.0, 0.3, 0.1], [0.0, 0.0, 1.0])
-        tau_b, d_b = many.step(q, dq, *ref, 0.001 if k else 0.0)
-        for i, c in enumerate(one):
-            tau, d = c.step(q[i], dq[i], *ref, 0.001 if k else 0.0)
-            np.testing.assert_allclose(tau, tau_b[i], rtol=1e-12, atol=1e-12)
-            np.testing.assert_allclose(d.weight_norms[0], d_b.weight_norms[i], rtol=1e-12)
-    for i, c in enumerate(one):
-        assert np.abs(c.state.W[0]).max() > 0.0
-        np.testing.assert_allclose(c.state.W[0], many.state.W[i], rtol=0, atol=1e-12)
+    one_equals_batched(p, seed=8)
 
 
 def test_basis_derivatives_against_finite_differences():
