@@ -46,13 +46,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from ibnlf_ros.core.kinematics import make_kinematics
-from ibnlf_ros.core.rbf import RBFNetwork
-from ibnlf_ros.core.structured import StructuredBasis
 from sim_plant.config import PlantConfig
 from sim_plant.dynamics import PlantDivergedError, RRPDynamics
 
 from ..summary import RunSummary
-from .one import params_record
+from .one import layer, params_record
 
 __all__ = ['available', 'simulate_batch_fast', 'prepare', 'run', 'finish', 'unsupported',
            'factor_centres', 'engine_name', 'BLOCK', 'ENGINES', 'ALIASES']
@@ -154,30 +152,9 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
     if kin.l1 != dyn.l1:
         raise NotImplementedError(f'the compiled engine assumes the plant l1 ({dyn.l1}) of the '
                                   f'controller ({kin.l1})')
-    if p.nn.basis == 'rbf':
-        rbf = RBFNetwork(p.nn)
-        layout = rbf.layout()
-        ck, ck2 = layout.centres, layout.centres_sq
-        kidx = np.flatnonzero(layout.scale != 0.0).astype(np.int64)  # inputs that count
-        factored, fidx, fval, fcount = factor_centres(ck, kidx)
-        nodes = p.nn.nodes
-        net = clib.RbfLayout.of(nodes=nodes, centres=ck, centres_sq=ck2, kidx=kidx,
-                                nk=kidx.size, factored=int(factored), fidx=fidx,
-                                fcols=fidx.shape[1], fval=fval, fwidth=fval.shape[1],
-                                fcount=fcount)
-        lattice, scale = None, layout.scale
-        s_row = nodes                            # S_prev: the previous sample's S
-    else:                        # the structured basis: S = g(x) (x) v(Z, dq)
-        lay = StructuredBasis(p.nn, kin.n).layout()
-        nodes = lay.size
-        lattice = clib.StructuredLayout.of(
-            lattice=lay.lattice, centres_x1=lay.centres[0], centres_x2=lay.centres[1],
-            centres_x3=lay.centres[2], inv_width=lay.inv_width,
-            inv_acceleration=lay.inv_acceleration, inv_velocity=lay.inv_velocity,
-            inv_friction=lay.inv_friction, factor_limit=lay.factor_limit,
-            n_joints=lay.n_joints, factors=lay.factors, size=lay.size)
-        net, scale = None, np.zeros(12)         # input_scale: the RBF's only
-        s_row = sum(lay.lattice) + lay.factors    # S_prev: the factors S is rebuilt from
+    # the NN's records (one.layer: the node's hot path packs the same); S_prev holds the
+    # previous sample's S (rbf) or the factors S is rebuilt from (structured)
+    net, lattice, nodes, s_row, _, _, scale = layer(p, kin)
     params = params_record(p, kin, scale)     # the controller's record, as the node's
     ref = sc.make_reference()
     dt_ns = int(round(cfg.dt * 1e9))

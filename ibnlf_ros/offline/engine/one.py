@@ -21,7 +21,7 @@ from ...core.rbf import RBFNetwork
 from ...core.structured import StructuredBasis
 from . import clib
 
-__all__ = ['OneStep', 'CompiledModel', 'unsupported', 'declare_step_one']
+__all__ = ['OneStep', 'CompiledModel', 'unsupported', 'declare_step_one', 'layer', 'params_record']
 
 _D = ctypes.c_double
 _I64 = ctypes.c_int64
@@ -58,7 +58,7 @@ def unsupported(robot: str, law: str, params) -> str | None:
     return None
 
 
-def _layer(p, kin):
+def layer(p, kin):
     """(net record or None, lattice record or None, l, S_prev length, scratch length, same,
     input_scale) of the NN of ``p`` (as batch.prepare packs them)."""
     from .batch import factor_centres
@@ -124,7 +124,7 @@ class CompiledModel:
 
     def _layer_of(self, params) -> None:
         self.params = params
-        net, lat, nodes, s_row, scratch, same, scale = _layer(params, self.kinematics)
+        net, lat, nodes, s_row, scratch, same, scale = layer(params, self.kinematics)
         self.net, self.lat, self.nodes, self.same, self._scale = net, lat, nodes, same, scale
         self.record = params_record(params, self.kinematics, scale)
         self.E = np.zeros(max(scratch, 1))
