@@ -22,11 +22,13 @@ for p in (str(ROOT), str(ROOT / 'test')):
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
-# property tests: the same examples on every run (reproducible in CI), and no too_slow health
-# check (a loaded 2-core machine is slow, not wrong); a test's own @settings still apply
+# property tests: the same examples on every run (reproducible in CI), no too_slow health
+# check and no per-example deadline (a loaded 2-core machine is slow, not wrong: the first
+# example of test_live_channels once took 374 ms, over hypothesis's 200 ms, and failed as
+# "flaky"); a test's own @settings still apply
 from hypothesis import HealthCheck, settings  # noqa: E402
 
-settings.register_profile('ibnlf', derandomize=True,
+settings.register_profile('ibnlf', derandomize=True, deadline=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile('ibnlf')
 
