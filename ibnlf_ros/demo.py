@@ -124,11 +124,14 @@ def _wait(pred, timeout: float, what: str, spin) -> None:
 
 def run_demo(scenario: str, out: Path, duration: float | None = None,
              startup_timeout: float = 60.0, stall_timeout: float = 60.0,
-             live: dict | None = None, state_vector_topics: bool = False) -> dict:
+             live: dict | None = None, state_vector_topics: bool = False,
+             hot_path: str | None = None) -> dict:
     """``live``: None, or the live view's {'host', 'port', 'wait_clients'}; with
     ``wait_clients`` N > 0 the run starts once N clients have subscribed to it.
     ``state_vector_topics``: the controller also publishes the eight older Vector3Stamped
-    state topics (the bag then holds both forms)."""
+    state topics (the bag then holds both forms). ``hot_path``: the controller's
+    ``hot_path`` parameter (python, compiled or auto); None: the scenario's, else the
+    node's default."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -199,7 +202,8 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
         L.start('controller', [*_exe('controller'), '--ros-args', '--params-file', params,
                                '-p', 'state_decimation:=1', '-p', 'state_timeout:=5.0',
                                '-p', 'lossless_outputs:=true', '-p',
-                               f'state_vector_topics:={str(state_vector_topics).lower()}'])
+                               f'state_vector_topics:={str(state_vector_topics).lower()}',
+                               *(['-p', f'hot_path:={hot_path}'] if hot_path else [])])
         _wait(lambda: state['ref'] or not L.alive('controller'), startup_timeout,
               'the controller to accept the reference', spin)
         if not L.alive('controller'):
@@ -295,6 +299,9 @@ def main(argv=None) -> int:
     ap.add_argument('--state-vector-topics', action='store_true',
                     help='the controller also publishes the eight older Vector3Stamped '
                     'state topics beside ~/controller_state (the bag holds both forms)')
+    ap.add_argument('--hot-path', choices=('python', 'compiled', 'auto'), default=None,
+                    help="the controller's 1 kHz path (docs/parameters.md: hot_path); default "
+                    "the scenario's, else the node's default")
     a = ap.parse_args(argv)
     if not 0 <= a.live_port <= 65535:
         ap.error(f'--live-port must be in [0, 65535], got {a.live_port}')
@@ -305,7 +312,7 @@ def main(argv=None) -> int:
     out = a.out or Path('results') / f'{Path(a.scenario).stem}-{time.strftime("%Y%m%d-%H%M%S")}'
     try:
         res = run_demo(a.scenario, out, a.duration, live=live,
-                       state_vector_topics=a.state_vector_topics)
+                       state_vector_topics=a.state_vector_topics, hot_path=a.hot_path)
     except (ScenarioError, FileExistsError) as exc:
         print(f'demo: {exc}', file=sys.stderr)
         return 2

@@ -161,10 +161,11 @@ CONTROLLER_SCHEMA = (
     _P('lossless_outputs', 'bool', False, 'Publish the command and state topics with KEEP_ALL '
        'history, so a stalled subscriber (a recorder) loses nothing; for simulations. False: '
        'KEEP_LAST 100, which never blocks the control loop (a real arm)', read_only=True),
-    _P('hot_path', 'string', 'python', 'Where the 1 kHz path (JointState -> step -> effort) '
-       'runs: python (rclpy and numpy, the reference), compiled (a C thread on rcl running '
-       'the C engine\'s step, outside the interpreter; robot rrp and law iblf with box_center '
-       '0 only: configure fails otherwise), or auto (compiled where supported, else python)',
+    _P('hot_path', 'string', 'auto', 'Where the 1 kHz path (JointState -> step -> effort) '
+       'runs: auto (compiled where supported, else python, with an INFO line saying why), '
+       'compiled (a C thread on rcl running the C engine\'s step, outside the interpreter; '
+       'robot rrp and law iblf with box_center 0 only: configure fails otherwise), or python '
+       '(rclpy and numpy, the reference)',
        read_only=True, choices=('python', 'compiled', 'auto')),
     _P('autostart', 'bool', True, 'Configure and activate at start-up (lifecycle); false: '
        'wait in the unconfigured state for `ros2 lifecycle set`', read_only=True),

@@ -59,6 +59,19 @@ def test_no_process_is_left_behind(demo):
     assert not [n for n, pid in pids.items() if pid_alive(pid)]
 
 
+def test_the_demo_runs_the_compiled_hot_path_where_it_can(demo):
+    """hot_path auto (the default): the paper's controller runs its 1 kHz path in C when
+    the library builds here (rcl headers, a compiler), else python, and says which."""
+    from ibnlf_ros.nodes import rt
+    try:
+        rt.library()
+        want = 'compiled'
+    except (rt.HotPathUnavailable, OSError):
+        want = 'python'
+    log = (demo['out'] / 'logs' / 'controller.log').read_text()
+    assert f'hot_path {want}' in log, log[-2000:]
+
+
 def test_lockstep_run_reproduces_the_offline_simulation(demo, offline):
     sc, sim = offline
     run = load_run(demo['out'] / 'bag')
