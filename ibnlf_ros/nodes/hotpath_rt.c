@@ -990,6 +990,19 @@ void ibnlf_rt_time_steps(RtModel *m, i64 n, const double *q, const double *dq,
     }
 }
 
+/* test/unit/nodes/test_rt_ring.py: one sample's record stamped stamp_ns, written as the
+ * thread writes one (record_slot, record_push): 1 stored, 0 dropped (the ring was full) */
+int ibnlf_rt_push_record(Rt *rt, i64 stamp_ns)
+{
+    RtRecord *r = record_slot(rt);
+    if (r == NULL)
+        return 0;
+    r->kind = K_STEP;
+    r->stamp_ns = stamp_ns;
+    record_push(rt);
+    return 1;
+}
+
 void ibnlf_rt_offline_free(Rt *rt)
 {
     free(rt);
