@@ -34,6 +34,8 @@ ibnlf_controller:
     safety_mass: 5.5
     # A longer gap between states is capped to this in the adaptation step [s]
     max_adaptation_dt: 0.01
+    # When the adaptation (22)-(23) of W_hat and p_hat stops (the freeze form of anti-windup): limits, while the effort limits shorten tracking or the box is violated (the paper's law wherever no limit binds); brakes, also while any safety brake acts (the box brake or wall, the keep-out wall, the spin brake), so W_hat does not wind up against them (general: docs/safety.md). Law iblf only: the other laws have no brakes
+    adaptation_freeze: 'limits'
     nn:
       # Number of RBF nodes l (read-only)
       nodes: 512

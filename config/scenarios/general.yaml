@@ -22,6 +22,10 @@ ibnlf_controller:
     p_hat_initial: [0.1, 0.1, 0.1]      # docs/spec.md: p_hat(0) > 0 required by (23), value not given
     weight_initial: 0.0                 # W_hat(0) = 0 (section 4)
     effort_limit: [1000.0, 1000.0, 1000.0]  # docs/spec.md: the paper has no limit; nothing clips
+    # general: no adaptation while a safety brake acts either (not only while the limits bind):
+    # Gamma = 2e4 on O(1) factors otherwise winds W up against the brakes and 7 of 3000 runs of
+    # the safety study at limits of 100 left the box; with it 0 (docs/safety.md)
+    adaptation_freeze: 'brakes'
     nn:
       basis: 'structured'               # general: the structured lattice basis (issue 18)
       lattice: [3, 11, 11]              # lattice nodes over x1, x2, x3: 363 nodes x 19 = 6897

@@ -87,8 +87,12 @@ from .rbf import RBFParams, make_basis
 from .validate import axis_vector, positive_vector
 
 __all__ = ['ControllerParams', 'AdaptiveState', 'StepDiagnostics', 'IblfController',
-           'SINGULAR_SIGMA', 'DAMPING', 'joint_vector', 'nullspace_projector']
+           'ADAPTATION_FREEZE', 'SINGULAR_SIGMA', 'DAMPING', 'joint_vector', 'nullspace_projector']
 
+# When the adaptation (22)-(23) stops (the freeze form of anti-windup): 'limits' while tracking
+# is shortened by the effort limits or the box is violated; 'brakes' also while any brake of
+# ``saturation`` acts (the box brake or wall, the keep-out wall, the spin brake), limits or not
+ADAPTATION_FREEZE = ('limits', 'brakes')
 SINGULAR_SIGMA = 0.03   # [m/rad] below this smallest singular value of J: damped, and a WARN
 DAMPING = 0.03          # [m/rad] lambda of the damped pseudo-inverse at s_min = 0
 
@@ -134,6 +138,9 @@ class ControllerParams:
     weight_initial: float = 0.0
     max_adaptation_dt: float = 0.01  # a longer gap is capped to this [s]
     safety_mass: float = 5.5         # bound on the task-space mass the brake plans with [kg]
+    # when (22)-(23) stop: 'limits', while tracking is shortened or the box is violated (the
+    # paper's law wherever no limit binds); 'brakes', also while any brake acts (ADAPTATION_FREEZE)
+    adaptation_freeze: str = 'limits'
     nn: RBFParams = field(default_factory=RBFParams)
     box_center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # c [m]
     # the null space of a redundant arm (n > 3 joints); unused for n = 3
@@ -172,6 +179,11 @@ class ControllerParams:
                                  f'{self.max_adaptation_dt!r}')
         if not isinstance(self.nn, RBFParams):
             raise ParameterError(f'nn must be RBFParams, got {type(self.nn).__name__}')
+        if not (isinstance(self.adaptation_freeze, str)
+                and self.adaptation_freeze in ADAPTATION_FREEZE):
+            raise ParameterError(f'adaptation_freeze must be one of '
+                                 f'{", ".join(map(repr, ADAPTATION_FREEZE))}, got '
+                                 f'{self.adaptation_freeze!r}')
 
 
 class AdaptiveState:
@@ -321,6 +333,7 @@ class IblfController:
         else:                            # the RRP guards are for the RRP arm only
             self._keep_out = self._spin = None
         self._lim_list = params.effort_limit.tolist()
+        self._freeze_brakes = params.adaptation_freeze == 'brakes'
 
     def set_params(self, params: ControllerParams) -> None:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
@@ -476,7 +489,8 @@ class IblfController:
             xrl, dxl, dql, tau_raw[0].tolist(), self._kc_list, self._lim_list, self._brake,
             self._keep_out, self._spin, x_abs=xl if self._centred else None)
         if quiet:
-            pick = over = np.zeros(1, dtype=bool)      # one robot, nothing binds: the paper's
+            # one robot, nothing binds and no brake acts: the paper's law
+            pick = over = braking = np.zeros(1, dtype=bool)
         else:
             box = saturation.brake_force(xr, dx, kc, *self._brake)
             if self._rrp:
@@ -511,13 +525,15 @@ class IblfController:
         tau = tau_raw.copy() if quiet else np.minimum(np.maximum(tau_raw, -lim), lim)
         saturated = over
 
-        # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or frozen
+        # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or
+        # frozen, and with adaptation_freeze 'brakes' none while a brake acts
+        stop = (saturated | braking) if self._freeze_brakes else saturated
         if self.batch == 1:             # one robot: the same on floats
-            active = np.array([not (self.frozen or saturated[0] or violation[0])])
+            active = np.array([not (self.frozen or stop[0] or violation[0])])
             st.dp = np.array([[o * t - sp * ph for o, t, sp, ph in zip(                 # (23)
                 oml, twl, self._sigma_p_list, st.p_hat[0].tolist())]])
         else:
-            active = ~(saturated | violation)
+            active = ~(stop | violation)
             if self.frozen:
                 active[:] = False
             st.dp = omega * tanh_w - p.sigma_p * st.p_hat                          # (23)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from ..core.controller import ControllerParams
+from ..core.controller import ADAPTATION_FREEZE, ControllerParams
 from ..core.errors import ParameterError
 from ..core.kinematics import make_kinematics
 from ..core.rbf import BASES, LAYOUTS, RBFParams
@@ -71,6 +71,12 @@ CONTROLLER_SCHEMA = (
     _P('max_adaptation_dt', 'double', 0.01,
        'A longer gap between states is capped to this in the adaptation step', 's', min=0.0,
        min_exclusive=True, max=1.0),
+    _P('adaptation_freeze', 'string', 'limits', 'When the adaptation (22)-(23) of W_hat and '
+       'p_hat stops (the freeze form of anti-windup): limits, while the effort limits shorten '
+       'tracking or the box is violated (the paper\'s law wherever no limit binds); brakes, '
+       'also while any safety brake acts (the box brake or wall, the keep-out wall, the spin '
+       'brake), so W_hat does not wind up against them (general: docs/safety.md). Law iblf '
+       'only: the other laws have no brakes', choices=ADAPTATION_FREEZE),
     _P('nn.nodes', 'int', 512, 'Number of RBF nodes l', read_only=True, min=1, max=100000),
     _P('nn.centers', 'string', 'literal', 'RBF centre layout', read_only=True, choices=LAYOUTS),
     _P('nn.width', 'double', 25.0, 'RBF width eta^2', read_only=True, min=1e-9, max=1e12),
@@ -228,7 +234,7 @@ def controller_params_from(values: Mapping[str, object], kinematics=None) -> Con
         nullspace_damping=float(v['nullspace_damping']), posture=posture,
         p_hat_initial=v['p_hat_initial'], weight_initial=float(v['weight_initial']),
         max_adaptation_dt=float(v['max_adaptation_dt']), safety_mass=float(v['safety_mass']),
-        nn=nn)
+        adaptation_freeze=v['adaptation_freeze'], nn=nn)
 
 
 def joint_names_from(values: Mapping[str, object], kinematics) -> list:

@@ -115,7 +115,8 @@ class IblfParams(Record):
                 ('brake_stiffness', _D * 3), ('brake_decel', _D), ('brake_gain', _D),
                 ('keep_r_min', _D), ('keep_decel', _D), ('keep_gain', _D),
                 ('keep_stiffness', _D), ('keep_zone', _D), ('spin_speed', _D),
-                ('spin_gain', _D), ('max_adaptation_dt', _D), ('input_scale', _D * 12)]
+                ('spin_gain', _D), ('max_adaptation_dt', _D), ('input_scale', _D * 12),
+                ('freeze_on_brake', _I64)]
 
 
 class PlantParams(Record):

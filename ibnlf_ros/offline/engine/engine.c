@@ -60,6 +60,8 @@ typedef struct {
     double spin_gain;           /* saturation.SPIN_GAIN [N m s/rad] */
     double max_adaptation_dt;   /* the adaptation step is min(dt, this) [s] */
     double input_scale[12];     /* RBFNetwork.layout().scale: Z is scaled by it */
+    i64 freeze_on_brake;        /* adaptation_freeze: 1 'brakes' (no adaptation while a brake
+                                   acts, as while the limits bind), 0 'limits' */
 } IblfParams;
 
 /* The plant (sim_plant: RRPDynamics without the per-robot m3, and PlantConfig) */
@@ -122,7 +124,8 @@ static const FieldInfo PARAMS_FIELDS[] = {
     FIELD(IblfParams, brake_gain), FIELD(IblfParams, keep_r_min), FIELD(IblfParams, keep_decel),
     FIELD(IblfParams, keep_gain), FIELD(IblfParams, keep_stiffness),
     FIELD(IblfParams, keep_zone), FIELD(IblfParams, spin_speed), FIELD(IblfParams, spin_gain),
-    FIELD(IblfParams, max_adaptation_dt), FIELD(IblfParams, input_scale), {NULL, 0, 0}};
+    FIELD(IblfParams, max_adaptation_dt), FIELD(IblfParams, input_scale),
+    FIELD(IblfParams, freeze_on_brake), {NULL, 0, 0}};
 static const FieldInfo PLANT_FIELDS[] = {
     FIELD(PlantParams, m2), FIELD(PlantParams, I1), FIELD(PlantParams, I2),
     FIELD(PlantParams, l1), FIELD(PlantParams, fv), FIELD(PlantParams, fc),
@@ -654,7 +657,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     }
     for (int j = 0; j < 3; j++)
         tau[j] = pmin(pmax(raw[j], -lim[j]), lim[j]);
-    active[i] = !(over || viol);
+    active[i] = !(over || viol || (P->freeze_on_brake && braking));
     for (int a = 0; a < 3; a++) {
         omp[a] = om[a];
         dpp[a] = om[a] * tw[a] - P->sigma_p[a] * ph[a];

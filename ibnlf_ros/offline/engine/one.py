@@ -101,7 +101,7 @@ def params_record(p, kin, input_scale) -> clib.IblfParams:
         keep_decel=k_decel, keep_gain=k_gain, keep_stiffness=k_stiff,
         keep_zone=saturation.KEEP_OUT_ZONE, spin_speed=saturation.spin_speed(p.effort_limit),
         spin_gain=saturation.SPIN_GAIN, max_adaptation_dt=p.max_adaptation_dt,
-        input_scale=input_scale)
+        input_scale=input_scale, freeze_on_brake=int(p.adaptation_freeze == 'brakes'))
 
 
 class CompiledModel:
