@@ -6,6 +6,7 @@ fail (``.ci/run`` installs gcc where it can). The first test builds the library 
 per-session cache (about 1 s): the source tree has no packaged library.
 """
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -116,6 +117,31 @@ def test_general_under_limits_and_noise_matches_the_numpy_path(general):
                             engine='c')
     assert np.count_nonzero(a['saturated']) > 20 and np.max(a['shortfall']) > 0.0
     agree(a, b)
+
+
+@pytest.mark.parametrize('name', ['tuned', 'general'])
+def test_adaptation_freeze_brakes_matches_the_numpy_path_where_the_brakes_act(
+        name, tuned, general):
+    """adaptation_freeze brakes (IblfParams.freeze_on_brake) in the safety study's setting:
+    limits of 100, noise, the promised disturbances, from rest. The brakes act where no limit
+    binds, so the weights differ from those of adaptation_freeze limits (the option acted:
+    numpy against numpy), and the C engine equals the numpy path to 1e-9 (the RBF network of
+    tuned, the structured basis of general)."""
+    base = {'tuned': tuned, 'general': general}[name]
+    runs = {}
+    for mode in ('limits', 'brakes'):
+        sc = with_limits(dataclasses.replace(base, controller=dict(
+            base.controller, adaptation_freeze=mode)), 100.0, (1e-4, 1e-3), 0.3, seed=7)
+        assert sc.controller_params.adaptation_freeze == mode
+        draws = draw_feasible(sc.with_duration(1.0), 3, seed=7)
+        steps = (draws['d'], draws['t_on'], draws['t_off'])
+        args = (sc, draws['q0'], np.zeros_like(draws['q0']), draws['payload'])
+        runs[mode] = simulate_batch(*args, disturbance=step_disturbance(*steps))
+    c = simulate_batch_fast(*args, step_disturbance=steps, engine='c')
+    agree(runs['brakes'], c)
+    on, off = runs['brakes']['weight_norms'], runs['limits']['weight_norms']
+    # the option acted: |W_i| differ by 24 % (tuned) and 29 % (general) of their largest
+    assert np.max(np.abs(on - off)) > 0.05 * np.max(np.abs(off)), name
 
 
 def test_the_ctypes_records_are_laid_out_as_the_c_structs():

@@ -96,8 +96,11 @@ def test_safety_compiled_agrees_with_the_numpy_path_on_general(tmp_path):
     """`safety general --compiled` (the C engine through driver.SAFETY) against the same
     command on the numpy path: the same draws, so the same outcome counts, and every
     metric of summary.json to 1e-9, the sweep's too; its most overloaded level leaves the
-    box, so the counts are not trivially zero. The CSV rows (rounded by the writer) agree."""
+    box, so the counts are not trivially zero. The CSV rows (rounded by the writer) agree.
+    general runs with adaptation_freeze brakes (test_c_engine shows that it acts there)."""
     from ibnlf_ros.offline import safety
+    from ibnlf_ros.scenario import load_scenario
+    assert load_scenario('general').controller_params.adaptation_freeze == 'brakes'
     args = ['general', '--runs', '3', '--duration', '0.6', '--seed', '4', '--batch', '16',
             '--sweep-runs', '1', '--sweep-duration', '1.6']      # level 1.2 leaves the box
     out = {}
@@ -168,3 +171,48 @@ def test_loads_near_every_bound_from_t0_keep_the_box(tuned):
     s = log['summary']
     assert np.all(s['violations'] == 0), s['max_abs_x_over_kc']
     assert np.all(s['peak_tau'] <= 100.0)
+
+
+# The seven draws of `safety general --runs 1000 --seed S --compiled` (seed 0: runs 213, 356,
+# 636; seed 1: 312, 910; seed 2: 509, 987) that left the box with adaptation_freeze limits, all
+# constant from t = 0 (load ratios 0.56-0.80), crossing x1 = +-kc1 within the first second:
+# Gamma = 2e4 on O(1) factors wound W up while the brakes acted (docs/safety.md).
+GENERAL_CROSSED = {
+    'q0': np.array([[-2.198365, 1.390381, 1.109365], [-2.841004, 1.748063, 0.823206],
+                    [-2.533635, 1.819392, 0.715314], [-2.78057, 1.869003, 0.703159],
+                    [-0.074462, 1.438518, 1.067305], [-2.349692, 1.573615, 0.705359],
+                    [-3.285225, 1.427328, 0.506218]]),
+    'payload': np.array([0.2061, 0.8296, 0.3488, 0.0121, 0.1915, 0.3338, 0.6294]),
+    'd': np.array([[-7.587, -53.773, 66.56], [56.363, -46.241, -43.792],
+                   [50.756, -53.368, 8.601], [54.801, -38.319, 5.064],
+                   [79.697, -1.527, 22.892], [26.893, -51.945, 4.572],
+                   [73.856, -14.688, 37.68]]),
+}
+
+
+def test_general_keeps_the_box_on_the_draws_that_left_it_only_with_adaptation_freeze_brakes():
+    """The C engine, 1 s, noise: with adaptation_freeze limits the draws leave the box again
+    (all seven with this noise seed, by up to 2.1 % of kc; at least five are asked for, as
+    another noise draw keeps the closest one inside), with brakes (general's setting) none
+    does, the closest at 0.981 kc."""
+    import dataclasses
+
+    from ibnlf_ros.offline.engine.batch import simulate_batch_fast
+    from ibnlf_ros.scenario import load_scenario
+    general = load_scenario('general')
+    assert general.controller_params.adaptation_freeze == 'brakes'
+    n = len(GENERAL_CROSSED['payload'])
+    out = {}
+    for mode in ('limits', 'brakes'):
+        sc = with_limits(dataclasses.replace(general, controller=dict(
+            general.controller, adaptation_freeze=mode)), 100.0, (1e-4, 1e-3), 1.0, seed=1)
+        load = np.abs(GENERAL_CROSSED['d']) + gravity_bound(sc, GENERAL_CROSSED['payload'])
+        assert np.all(load <= FEASIBLE_FRACTION * 100.0)            # inside the promise
+        log = simulate_batch_fast(sc, GENERAL_CROSSED['q0'], np.zeros((n, 3)),
+                                  GENERAL_CROSSED['payload'], record=False,
+                                  step_disturbance=(GENERAL_CROSSED['d'], np.zeros(n),
+                                                    np.full(n, np.inf)), engine='c')
+        out[mode] = log['summary']
+    assert np.count_nonzero(out['limits']['violations']) >= 5, out['limits']['violations']
+    assert np.all(out['brakes']['violations'] == 0), out['brakes']['max_abs_x_over_kc']
+    assert np.max(out['brakes']['max_abs_x_over_kc']) < 0.99

@@ -49,10 +49,14 @@ def close(a, b, what):
     assert err <= TOL, f'{what}: C {a.tolist()} vs numpy {b.tolist()} (rel err {err:.3g})'
 
 
-def compare(sc, seed, n=300):
+def compare(sc, seed, n=300, freeze=None):
+    """``freeze``: the adaptation_freeze to start with (None: the scenario's); from n / 4 to
+    3 n / 4 the other one is in effect (a live change through set_params)."""
     rng = np.random.default_rng(seed)
     kin = make_kinematics('rrp')
     p = sc.controller_params
+    if freeze is not None:
+        p = dataclasses.replace(p, adaptation_freeze=freeze)
     ref = IblfController(p, kin)
     c = CompiledModel(p, kin)
     q0, _, _ = sample_initial_states(sc, n, seed, fill=0.95)
@@ -60,14 +64,22 @@ def compare(sc, seed, n=300):
     gains = dataclasses.replace(p, kz=p.kz * 1.3, kw=p.kw * 0.7, gamma=p.gamma * 0.5,
                                 delta=p.delta * 2.0)
     other_nn = dataclasses.replace(p, nn=dataclasses.replace(p.nn, width=p.nn.width * 1.5))
-    events = {n // 6: 'gains', n // 3: 'reset', n // 2: 'freeze', 2 * n // 3: 'thaw',
-              3 * n // 4: 'nn', 5 * n // 6: 'discard', n - 20: 'load'}
+    toggled = dataclasses.replace(gains, adaptation_freeze={'limits': 'brakes', 'brakes':
+                                                            'limits'}[p.adaptation_freeze])
+    events = {n // 6: 'gains', n // 4: 'toggle', n // 3: 'reset', n // 2: 'freeze',
+              2 * n // 3: 'thaw', 3 * n // 4: 'nn', 5 * n // 6: 'discard', n - 20: 'load'}
     stats = dict(saturated=0, violation=0, capped=0, adapted=0)
+    # samples after which no adaptation is pending though no limit bound, the box held and
+    # nothing froze it: a brake acted under adaptation_freeze 'brakes'
+    braked = {'limits': 0, 'brakes': 0}
     for k in range(n):
         what = events.get(k)
         if what == 'gains':
             ref.set_params(gains)
             c.set_params(gains)
+        elif what == 'toggle':
+            ref.set_params(toggled)
+            c.set_params(toggled)
         elif what == 'nn':
             ref.set_params(other_nn)
             c.set_params(other_nn)
@@ -102,23 +114,31 @@ def compare(sc, seed, n=300):
         assert bool(o.dt_capped) == bool(d.dt_capped), k
         close(o.adapted_dt, d.adapted_dt[0], f'adapted_dt at {k}')
         assert bool(c.state.active[0]) == bool(ref.state.active[0]), k
+        if not (ref.state.active[0] or d.saturated[0] or d.violation[0] or ref.frozen):
+            braked[ref.params.adaptation_freeze] += 1
         stats['saturated'] += bool(o.saturated)
         stats['violation'] += bool(o.violation)
         stats['capped'] += bool(o.dt_capped)
         stats['adapted'] += o.adapted_dt > 0.0
     close(c.state.W, ref.state.W, 'W at the end')
     close(c.state.p_hat, ref.state.p_hat, 'p_hat at the end')
+    stats.update({f'braked_{k}': v for k, v in braked.items()})
     return stats
 
 
-@pytest.mark.parametrize('name', ['paper', 'tuned', 'general'])
-def test_one_step_matches_the_numpy_step(name, paper, tuned, general):
+@pytest.mark.parametrize('name,freeze', [('paper', None), ('tuned', None), ('general', None),
+                                         ('tuned', 'brakes'), ('general', 'limits')])
+def test_one_step_matches_the_numpy_step(name, freeze, paper, tuned, general):
+    """Each scenario as its YAML says (general: adaptation_freeze brakes) and with the other
+    adaptation_freeze first; either way the other one is in effect for half the samples."""
     sc = {'paper': paper, 'tuned': tuned, 'general': general}[name]
-    stats = compare(sc, seed={'paper': 1, 'tuned': 2, 'general': 3}[name])
+    stats = compare(sc, seed={'paper': 1, 'tuned': 2, 'general': 3}[name], freeze=freeze)
     # the draws reach the branches that matter: adaptation steps, capped gaps, and the
     # safety filter (a state held to numpy only in the quiet branch would prove little)
     assert stats['adapted'] > 50 and stats['capped'] > 10, stats
     assert stats['saturated'] + stats['violation'] > 5, stats
+    # adaptation_freeze brakes froze where only a brake acted, and limits never did
+    assert stats['braked_brakes'] > 5 and stats['braked_limits'] == 0, stats
 
 
 def test_a_reference_outside_the_box_is_refused_and_changes_nothing(paper):

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ibnlf_ros.core import iblf
+from ibnlf_ros.core import iblf, saturation
 from ibnlf_ros.core.controller import IblfController
 from ibnlf_ros.core.errors import (
     ImplausibleInputError,
@@ -147,6 +147,8 @@ def test_freeze_and_reset():
     ({'gamma': [1.0, float('nan'), 1.0]}, 'gamma: expected finite numbers'),
     ({'nn.centers': 'ring'}, "nn.centers: expected one of"),
     ({'bogus': 1.0}, 'bogus: unknown parameter'),
+    ({'adaptation_freeze': 'brake'},
+     r"adaptation_freeze: expected one of \['limits', 'brakes'\], got 'brake'"),
 ])
 def test_bad_parameters_name_the_field_value_and_expectation(over, msg):
     with pytest.raises(ValueError, match=msg):
@@ -157,6 +159,9 @@ def test_parameter_dataclass_validates_directly():
     p = controller_params_from({})
     with pytest.raises(ParameterError, match=r'delta must be > 0 on every axis, got \[0.1, 0.0'):
         type(p)(**{**p.__dict__, 'delta': [0.1, 0.0, 0.1]})
+    with pytest.raises(ParameterError, match=r"adaptation_freeze must be one of 'limits', "
+                                             r"'brakes', got 'always'"):
+        type(p)(**{**p.__dict__, 'adaptation_freeze': 'always'})
 
 
 def test_batched_step_equals_separate_steps():
@@ -178,7 +183,11 @@ DIAG = ('x', 'dx', 'z', 'omega', 'alpha', 'dalpha', 'tau_x', 'tau_unsaturated',
     {'effort_limit': [15.0] * 3},                           # the allocation and brakes act
     {'box_center': [-0.02, -0.05, 0.1], 'effort_limit': [40.0] * 3},       # a centred box
     {'nn.basis': 'structured', 'nn.lattice': [2, 4, 4], 'nn.factor_limit': 2.0,
-     'effort_limit': [25.0] * 3}])
+     'effort_limit': [25.0] * 3},
+    # frozen while a brake acts (the wall at x1 = 0.24) with limits that rarely bind
+    {'effort_limit': [300.0] * 3, 'adaptation_freeze': 'brakes'},
+    {'nn.basis': 'structured', 'nn.lattice': [2, 4, 4], 'nn.factor_limit': 2.0,
+     'effort_limit': [300.0] * 3, 'adaptation_freeze': 'brakes'}])
 def test_one_robot_path_equals_the_batched_path_over_many_steps(over):
     """The one-robot step (floats, the quick test of ``saturation``) against the batched
     arrays: effort, every diagnostic, W and p_hat, sample by sample, while the weights adapt,
@@ -190,6 +199,7 @@ def test_one_robot_path_equals_the_batched_path_over_many_steps(over):
     one = [IblfController(p) for _ in range(3)]
     many = IblfController(p, batch=3)
     acted = {'saturated': False, 'violation': False}
+    braked = 0                    # samples frozen with no limit bound and inside the box
     for k in range(60):
         q = q0 + 0.02 * np.sin(0.2 * k + np.arange(3))[:, None]
         dq = rng.normal(0.0, 0.5, (3, 3))
@@ -202,8 +212,10 @@ def test_one_robot_path_equals_the_batched_path_over_many_steps(over):
             for f in DIAG:
                 np.testing.assert_allclose(getattr(d1, f)[0], getattr(db, f)[i], rtol=1e-12,
                                            atol=1e-12, err_msg=f)
+            assert c.state.active[0] == many.state.active[i], (k, i)   # the same freeze
         for f in acted:
             acted[f] |= bool(np.any(getattr(db, f)))
+        braked += int(np.sum(~many.state.active & ~db.saturated & ~db.violation))
     for i, c in enumerate(one):
         np.testing.assert_allclose(c.state.W[0], many.state.W[i], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(c.state.p_hat[0], many.state.p_hat[i], rtol=1e-12)
@@ -212,6 +224,57 @@ def test_one_robot_path_equals_the_batched_path_over_many_steps(over):
         assert acted['saturated']
     if 'box_center' in over:
         assert acted['violation']
+    # only adaptation_freeze 'brakes' freezes where no limit binds (a brake acts there)
+    assert (braked > 0) == (over.get('adaptation_freeze') == 'brakes'), braked
+
+
+def _approaching_a_face():
+    """(q, dq): 5 cm from the face x1 = +kc1, approaching it at 2.5 m/s, where the box brake
+    of limits 1000 allows sqrt(2 a h) = 1.9 m/s (a = 0.2 * 1000 / 5.5): the brake acts."""
+    q = KIN.ik(np.array([0.2, 0.6, 0.8]))
+    return q, np.linalg.solve(KIN.jacobian(q), [2.5, 0.0, 0.0])
+
+
+@pytest.mark.parametrize('batch', [1, 2])
+def test_adaptation_freeze_brakes_stops_the_adaptation_while_a_brake_acts(batch):
+    """adaptation_freeze: with 'brakes' no step of (22)-(23) follows a sample where a brake
+    acts and no limit binds; with 'limits' (the default, the paper's law there) one does. The
+    brake is checked with saturation.brake_force, not the controller's own flags."""
+    q, dq = _approaching_a_face()
+    if batch == 2:
+        q, dq = np.stack([q, q]), np.stack([dq, dq])
+    ref = (np.array([0.2, 0.6, 0.8]), np.zeros(3), np.zeros(3))
+    after = {}
+    for mode in ('limits', 'brakes'):
+        p = controller_params_from({'effort_limit': [1000.0] * 3, 'gamma': [500.0] * 3,
+                                    'sigma': [0.01] * 3, 'adaptation_freeze': mode})
+        c = IblfController(p, batch=batch)
+        _, d = c.step(q, dq, *ref, 0.0)
+        brake = saturation.brake_force(d.x, d.dx, p.kc, *saturation.brake_parameters(
+            p.effort_limit, p.safety_mass, p.kc))
+        assert np.all(brake[:, 0] < 0.0) and np.all(brake[:, 1:] == 0.0)  # acts, inwards
+        assert not d.saturated.any() and not d.violation.any()          # no limit binds
+        p_hat = c.state.p_hat.copy()
+        c.step(q, dq, *ref, 0.001)
+        after[mode] = (c.state.W.copy(), c.state.p_hat.copy(), p_hat)
+    W, p_hat, p_hat0 = after['brakes']
+    assert np.all(W == 0.0) and np.array_equal(p_hat, p_hat0)     # nothing adapted
+    W, p_hat, p_hat0 = after['limits']
+    assert np.abs(W).max() > 1e-6 and not np.array_equal(p_hat, p_hat0)   # adapted
+
+
+def test_adaptation_freeze_brakes_is_the_default_law_where_no_brake_acts():
+    """Away from the walls, the keep-out cylinder and the spin limit, 'brakes' and 'limits'
+    give the same efforts, weights and p_hat to the last bit."""
+    runs = {}
+    for mode in ('limits', 'brakes'):
+        c = make(gamma=[500.0] * 3, sigma=[0.01] * 3, adaptation_freeze=mode)
+        taus = [c.step(Q0 + 0.001 * k, DQ0, XD, DXD, DDXD, 0.001 if k else 0.0)[0]
+                for k in range(30)]
+        runs[mode] = (np.array(taus), c.state.W.copy(), c.state.p_hat.copy())
+    for a, b in zip(runs['limits'], runs['brakes']):
+        assert np.array_equal(a, b)
+    assert np.abs(runs['brakes'][1]).max() > 0.0
 
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
