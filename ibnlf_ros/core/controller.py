@@ -52,7 +52,9 @@ sqrt(min L) rad/s stops the light arm from spinning up there before the NN has l
 disturbance. It needs no model: only the kinematics, the limits and a bound on the mass. Within the
 limits and away from the walls the law is the paper's, bit for bit. Adaptation stops while tracking
 is shortened (the freeze form of anti-windup, as in the modified-error schemes for adaptive NN
-control under saturation), and restarts by itself.
+control under saturation), and restarts by itself; with ``adaptation_freeze`` 'brakes' it also
+stops while any brake acts (``general``: a fast adaptation otherwise winds W up against the
+brakes; docs/safety.md).
 
 Feasibility condition (what zero violations is promised for, and checked by the ``safety``
 study): for every joint, |d_j| + max over the box |G_j(q)| <= 0.8 L_j (d the external
