@@ -99,6 +99,8 @@ def test_plant_params_file_with_integers(make_node):
     ('nn:\n  nodes: 512.5', r'nn.nodes: expected an integer, got 512.5'),
     ('nn:\n  nodes: 0', r'nn.nodes: expected every value >= 1, got 0'),
     ('state_decimation: true', r'state_decimation: expected an integer, got True'),
+    ('adaptation_freeze: always', r"adaptation_freeze: expected one of \['limits', 'brakes'\], "
+                                  r"got 'always'"),
 ])
 def test_bad_start_up_file_is_one_parameter_error_line_naming_the_field(make_node, body, msg):
     node = make_node(_file(body))
@@ -147,6 +149,26 @@ def test_set_with_bad_integers_is_refused_and_the_old_value_kept(make_node, para
     r = node.set_parameters_atomically([param])
     assert not r.successful and re.search(msg, r.reason), r.reason
     assert read_schema(node, CONTROLLER_SCHEMA) == before
+
+
+def test_adaptation_freeze_is_set_live_and_a_bad_value_is_refused_naming_it(make_node):
+    """adaptation_freeze is live, as safety_mass and max_adaptation_dt: 'brakes' is taken
+    and builds the law's parameters; a value not in the choices is refused, the old kept."""
+    from ibnlf_ros.params.controller import controller_params_from
+    node = make_node()
+    declare_schema(node, CONTROLLER_SCHEMA)
+    install_validator(node, CONTROLLER_SCHEMA)
+    assert read_schema(node, CONTROLLER_SCHEMA)['adaptation_freeze'] == 'limits'
+    r = node.set_parameters_atomically([Parameter('adaptation_freeze', Parameter.Type.STRING,
+                                                  'brakes')])
+    assert r.successful, r.reason
+    v = read_schema(node, CONTROLLER_SCHEMA)
+    assert controller_params_from(v).adaptation_freeze == 'brakes'
+    r = node.set_parameters_atomically([Parameter('adaptation_freeze', Parameter.Type.STRING,
+                                                  'brake')])
+    assert not r.successful and re.search(r"adaptation_freeze: expected one of \['limits', "
+                                          r"'brakes'\], got 'brake'", r.reason), r.reason
+    assert read_schema(node, CONTROLLER_SCHEMA) == v
 
 
 def test_set_parameters_service_with_an_integer_array_as_ros2_param_set_sends_it(make_node):
