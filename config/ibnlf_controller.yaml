@@ -34,6 +34,8 @@ ibnlf_controller:
     safety_mass: 5.5
     # A longer gap between states is capped to this in the adaptation step [s]
     max_adaptation_dt: 0.01
+    # When the adaptation (22)-(23) of W_hat and p_hat stops (the freeze form of anti-windup): limits, while the effort limits shorten tracking or the box is violated (the paper's law wherever no limit binds); brakes, also while any safety brake acts (the box brake or wall, the keep-out wall, the spin brake), so W_hat does not wind up against them (general: docs/safety.md). Law iblf only: the other laws have no brakes
+    adaptation_freeze: 'limits'
     nn:
       # Number of RBF nodes l (read-only)
       nodes: 512
@@ -101,8 +103,8 @@ ibnlf_controller:
     fault_action: 'zero_effort'
     # Publish the command and state topics with KEEP_ALL history, so a stalled subscriber (a recorder) loses nothing; for simulations. False: KEEP_LAST 100, which never blocks the control loop (a real arm) (read-only)
     lossless_outputs: false
-    # Where the 1 kHz path (JointState -> step -> effort) runs: python (rclpy and numpy, the reference), compiled (a C thread on rcl running the C engine's step, outside the interpreter; robot rrp and law iblf with box_center 0 only: configure fails otherwise), or auto (compiled where supported, else python) (read-only)
-    hot_path: 'python'
+    # Where the 1 kHz path (JointState -> step -> effort) runs: auto (compiled where supported, else python, with an INFO line saying why), compiled (a C thread on rcl running the C engine's step, outside the interpreter; robot rrp and law iblf with box_center 0 only: configure fails otherwise), or python (rclpy and numpy, the reference) (read-only)
+    hot_path: 'auto'
     # Configure and activate at start-up (lifecycle); false: wait in the unconfigured state for `ros2 lifecycle set` (read-only)
     autostart: true
     # Period of /diagnostics [s] (read-only)
