@@ -74,7 +74,7 @@ plant:
     inject_state_delay: 0.0
     # Matched subscribers of /joint_states to wait for before the first state; all but one (the controller) must also be matched on /clock and ~/end_effector (a recorder) (read-only)
     wait_for_subscribers: 1
-    # Where the 1 kHz loop (commands in; integrate; /joint_states, /clock and ~/end_effector out) runs: python (rclpy, the reference), compiled (a C thread on the node's rcl handle, the C engine's RK4 arm, outside the interpreter; model rrp without measurement noise only: the node refuses to start otherwise), or auto (compiled where supported, else python) (read-only)
-    hot_path: 'python'
+    # Where the 1 kHz loop (commands in; integrate; /joint_states, /clock and ~/end_effector out) runs: auto (compiled where supported, else python, with an INFO line saying why), compiled (a C thread on the node's rcl handle, the C engine's RK4 arm, outside the interpreter; model rrp without measurement noise only: the node refuses to start otherwise), or python (rclpy, the reference) (read-only)
+    hot_path: 'auto'
     # Wall time to wait after the subscribers appeared (lets a recorder match every topic) [s] (read-only)
     start_delay: 0.0

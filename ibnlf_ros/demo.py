@@ -129,9 +129,9 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
     """``live``: None, or the live view's {'host', 'port', 'wait_clients'}; with
     ``wait_clients`` N > 0 the run starts once N clients have subscribed to it.
     ``state_vector_topics``: the controller also publishes the eight older Vector3Stamped
-    state topics (the bag then holds both forms). ``hot_path``: the controller's
-    ``hot_path`` parameter (python, compiled or auto); None: the scenario's, else the
-    node's default."""
+    state topics (the bag then holds both forms). ``hot_path``: the controller's and the
+    plant's ``hot_path`` parameter (python, compiled or auto); None: the scenario's, else
+    the nodes' default (auto)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -218,7 +218,8 @@ def run_demo(scenario: str, out: Path, duration: float | None = None,
             _start_live(L, live, state, startup_timeout, spin)
             result['live_url'] = state['live_url']
         L.start('plant', [*_exe('plant'), '--ros-args', '--params-file', params, '-p', dur,
-                          '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=0.5'])
+                          '-p', 'wait_for_subscribers:=2', '-p', 'start_delay:=0.5',
+                          *(['-p', f'hot_path:={hot_path}'] if hot_path else [])])
         print('demo: all nodes up; running', file=sys.stderr)
         t_run0 = time.monotonic()
         last_print, last_t, last_progress = 0.0, -1.0, time.monotonic()
@@ -300,8 +301,8 @@ def main(argv=None) -> int:
                     help='the controller also publishes the eight older Vector3Stamped '
                     'state topics beside ~/controller_state (the bag holds both forms)')
     ap.add_argument('--hot-path', choices=('python', 'compiled', 'auto'), default=None,
-                    help="the controller's 1 kHz path (docs/parameters.md: hot_path); default "
-                    "the scenario's, else the node's default")
+                    help="the 1 kHz paths of the controller and the plant (docs/parameters.md: "
+                    "hot_path); default the scenario's, else the nodes' default, auto")
     a = ap.parse_args(argv)
     if not 0 <= a.live_port <= 65535:
         ap.error(f'--live-port must be in [0, 65535], got {a.live_port}')

@@ -45,13 +45,15 @@ def _nodes(context):
     bag = get('bag') or str(Path('results') / f'{scenario.stem}-{time.strftime("%Y%m%d-%H%M%S")}'
                             / 'bag')
     run = {'duration': float(get('duration'))} if get('duration') else {}
+    # hot_path (controller and plant): empty keeps the scenario's, else the nodes' default
+    hot = {'hot_path': get('hot_path')} if get('hot_path') else {}
     # Each node gets the scenario file by path (--params-file), then its overrides as a dict
     # (launch_ros keys that one by the node's name). Not the package's defaults files before
     # it: rclpy applies every /** value before every node-specific one, so config/plant.yaml's
     # plant: duration would beat the scenario's /**: duration (the nodes declare the same
     # defaults from their schemas anyway).
     plant = Node(package='ibnlf_ros', executable='plant', name='plant', output='screen',
-                 parameters=[str(scenario), {**run, 'mode': 'lockstep',
+                 parameters=[str(scenario), {**run, **hot, 'mode': 'lockstep',
                                              'wait_for_subscribers': 2, 'start_delay': 2.0}])
     return [
         Node(package='ibnlf_ros', executable='record', name='recorder', output='screen',
@@ -61,7 +63,8 @@ def _nodes(context):
         Node(package='ibnlf_ros', executable='controller', name='ibnlf_controller',
              output='screen', parameters=[str(scenario), {
                  'state_decimation': 1, 'state_timeout': 5.0, 'lossless_outputs': True,
-                 'state_vector_topics': get('state_vector_topics').lower() == 'true'}]),
+                 'state_vector_topics': get('state_vector_topics').lower() == 'true',
+                 **hot}]),
         plant,
         RegisterEventHandler(OnProcessExit(target_action=plant, on_exit=[
             EmitEvent(event=Shutdown(reason='the plant finished the scenario'))])),
@@ -79,5 +82,9 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('state_vector_topics', default_value='false',
                               description='true: the controller also publishes the eight '
                               'older Vector3Stamped state topics'),
+        DeclareLaunchArgument('hot_path', default_value='', choices=['', 'python',
+                                                                     'compiled', 'auto'],
+                              description='the 1 kHz paths of the controller and the plant: '
+                              "python, compiled or auto; empty: the scenario's, else auto"),
         OpaqueFunction(function=_nodes),
     ])

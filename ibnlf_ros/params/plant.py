@@ -92,11 +92,12 @@ PLANT_SCHEMA = (
     _P('wait_for_subscribers', 'int', 1, 'Matched subscribers of /joint_states to wait for '
        'before the first state; all but one (the controller) must also be matched on /clock '
        'and ~/end_effector (a recorder)', min=0, read_only=True),
-    _P('hot_path', 'string', 'python', 'Where the 1 kHz loop (commands in; integrate; '
-       '/joint_states, /clock and ~/end_effector out) runs: python (rclpy, the reference), '
-       'compiled (a C thread on the node\'s rcl handle, the C engine\'s RK4 arm, outside the '
-       'interpreter; model rrp without measurement noise only: the node refuses to start '
-       'otherwise), or auto (compiled where supported, else python)', read_only=True,
+    _P('hot_path', 'string', 'auto', 'Where the 1 kHz loop (commands in; integrate; '
+       '/joint_states, /clock and ~/end_effector out) runs: auto (compiled where supported, '
+       'else python, with an INFO line saying why), compiled (a C thread on the node\'s rcl '
+       'handle, the C engine\'s RK4 arm, outside the interpreter; model rrp without '
+       'measurement noise only: the node refuses to start otherwise), or python (rclpy, the '
+       'reference)', read_only=True,
        choices=('python', 'compiled', 'auto')),
     _P('start_delay', 'double', 0.0, 'Wall time to wait after the subscribers appeared (lets a '
        'recorder match every topic)', 's', min=0.0, read_only=True),

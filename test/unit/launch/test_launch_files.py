@@ -210,7 +210,7 @@ def test_controller_launch_refuses_a_missing_params_file(monkeypatch, tmp_path):
 def test_demo_launch_arguments_nodes_and_shutdown(monkeypatch, tmp_path, install):
     mod = _load(monkeypatch, 'demo.launch.py')
     declared, out = _run(mod, scenario='tuned', duration='2.5', bag=str(tmp_path / 'b'))
-    assert set(declared) == {'scenario', 'duration', 'bag', 'state_vector_topics'}
+    assert set(declared) == {'scenario', 'duration', 'bag', 'state_vector_topics', 'hot_path'}
     nodes = [e for e in out if type(e).__name__ == 'Node']
     assert {n.kwargs['executable'] for n in nodes} == {'record', 'reference', 'controller',
                                                        'plant'} <= _executables()
@@ -227,6 +227,13 @@ def test_demo_launch_arguments_nodes_and_shutdown(monkeypatch, tmp_path, install
     _, both = _run(mod, scenario='tuned', state_vector_topics='true')
     (ctrl,) = [e for e in both if e.kwargs.get('executable') == 'controller']
     assert ctrl.kwargs['parameters'][1]['state_vector_topics'] is True
+    # hot_path: unset, the nodes' own; set, both the controller's and the plant's
+    assert 'hot_path' not in by['controller']['parameters'][1]
+    assert 'hot_path' not in by['plant']['parameters'][1]
+    _, py = _run(mod, scenario='tuned', hot_path='python')
+    hot = {e.kwargs['executable']: e.kwargs['parameters'][1] for e in py
+           if type(e).__name__ == 'Node' and e.kwargs['executable'] in ('controller', 'plant')}
+    assert hot['controller']['hot_path'] == hot['plant']['hot_path'] == 'python'
     nodes_by = {n.kwargs['executable']: n for n in nodes}
     tuned = yaml.safe_load(Path(scenario).read_text())
     assert _applied(nodes_by['plant'])['duration'] == 2.5        # the argument beats /**
