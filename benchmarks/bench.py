@@ -542,10 +542,11 @@ def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: i
 
 
 def bench_realtime(quick: bool, domain: int, decimation: int = 1,
-                   hot_path: str = 'python', plant_hot_path: str = 'python') -> dict:
+                   hot_path: str = 'python', plant_hot_path: str = 'python',
+                   priority: int = 0) -> dict:
     """The realtime 1 kHz closed loop; ``hot_path`` the controller's path, ``plant_hot_path``
-    the plant's. Beside the plant's late/missing counts and tick periods: the gaps between
-    the controller's answers (``command_gap_ms``), from their DDS source timestamps (when the
+    the plant's, ``priority`` both nodes' ``realtime_priority`` (0: off). Beside the plant's
+    late/missing counts and tick periods: the gaps between the controller's answers (``command_gap_ms``), from their DDS source timestamps (when the
     controller published them, not when this process took them), taken by a listener here
     between the first answer and the plant's exit."""
     e = Env(domain)
@@ -559,7 +560,8 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER)], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                  '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}',
-                 '-p', f'hot_path:={hot_path}'], 'controller')
+                 '-p', f'hot_path:={hot_path}', '-p', f'realtime_priority:={priority}'],
+                'controller')
         time.sleep(3.0)
         from std_msgs.msg import Float64MultiArray
         with _test_node(domain) as (node, ex):
@@ -567,7 +569,8 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
                                      on_command, 1000)
             plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
                              '-p', 'mode:=realtime', '-p', f'duration:={dur}',
-                             '-p', f'hot_path:={plant_hot_path}'], 'plant')
+                             '-p', f'hot_path:={plant_hot_path}',
+                             '-p', f'realtime_priority:={priority}'], 'plant')
             deadline = time.monotonic() + 600
             while plant.poll() is None and time.monotonic() < deadline:
                 ex.spin_once(timeout_sec=0.05)
@@ -586,7 +589,10 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
                                'p99': float(np.percentile(gaps, 99)),
                                'max': float(np.max(gaps))},
             'target_percent': 1.0, 'state_decimation': decimation, 'hot_path': hot_path,
-            'plant_hot_path': plant_hot_path}
+            'plant_hot_path': plant_hot_path, 'realtime_priority': priority,
+            'fifo_applied': priority > 0 and all(
+                f'realtime_priority {priority}: SCHED_FIFO {priority} for ' in
+                (e.tmp / f'{n}.log').read_text() for n in ('plant', 'controller'))}
 
 
 def bench_node_step(quick: bool) -> dict:
@@ -1509,6 +1515,11 @@ def main(argv=None) -> int:
                     help='the plant\'s 1 kHz loop(s) for realtime and lockstep, with each '
                     '--hot-path (python keeps the keys above, compiled adds _plant_compiled: '
                     'realtime_compiled_plant_compiled runs both in C); default both')
+    ap.add_argument('--realtime-priority', type=int, default=0, metavar='N',
+                    help='realtime: also run both loops compiled with realtime_priority N '
+                    '(SCHED_FIFO; needs root, CAP_SYS_NICE or an rtprio limit), twice, '
+                    'interleaved with two more runs at normal priority (keys _fifoN_runK, '
+                    '_runK); default 0: not')
     ap.add_argument('--save', action='store_true',
                     help='also write benchmarks/baseline-<date>.json')
     a = ap.parse_args(argv)
@@ -1569,6 +1580,15 @@ def main(argv=None) -> int:
             out[f'realtime{sfx}'] = bench_realtime(a.quick, domain + 2, 1, hp, pp)
             out[f'realtime_decimation_10{sfx}'] = bench_realtime(a.quick, domain + 6, 10, hp,
                                                                 pp)
+        if a.realtime_priority and 'compiled' in paths and 'compiled' in a.plant_hot_path:
+            # both loops in C on SCHED_FIFO, beside the same pairing at normal priority
+            # above: the same run, so the ratio is this machine's, not a quieter moment's
+            fifo = f'_compiled_plant_compiled_fifo{a.realtime_priority}'
+            for rep in (1, 2):
+                out[f'realtime{fifo}_run{rep}'] = bench_realtime(
+                    a.quick, domain + 2, 1, 'compiled', 'compiled', a.realtime_priority)
+                out[f'realtime_compiled_plant_compiled_run{rep + 1}'] = bench_realtime(
+                    a.quick, domain + 2, 1, 'compiled', 'compiled')
     if 'node_step' in want:
         progress('the node step: compiled (C) beside numpy')
         out['node_step'] = bench_node_step(a.quick)

@@ -105,6 +105,8 @@ ibnlf_controller:
     lossless_outputs: false
     # Where the 1 kHz path (JointState -> step -> effort) runs: auto (compiled where supported, else python, with an INFO line saying why), compiled (a C thread on rcl running the C engine's step, outside the interpreter; robot rrp and law iblf with box_center 0 only: configure fails otherwise), or python (rclpy and numpy, the reference) (read-only)
     hot_path: 'auto'
+    # SCHED_FIFO priority (1-99) of the compiled 1 kHz thread and the middleware's threads (docs/performance.md); the interpreter's threads stay SCHED_OTHER. 0: off. Needs root, CAP_SYS_NICE or an rtprio limit; refused with a WARN otherwise. Not applied on the python path (read-only)
+    realtime_priority: 0
     # Configure and activate at start-up (lifecycle); false: wait in the unconfigured state for `ros2 lifecycle set` (read-only)
     autostart: true
     # Period of /diagnostics [s] (read-only)

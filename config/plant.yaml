@@ -76,5 +76,7 @@ plant:
     wait_for_subscribers: 1
     # Where the 1 kHz loop (commands in; integrate; /joint_states, /clock and ~/end_effector out) runs: auto (compiled where supported, else python, with an INFO line saying why), compiled (a C thread on the node's rcl handle, the C engine's RK4 arm, outside the interpreter; model rrp without measurement noise only: the node refuses to start otherwise), or python (rclpy, the reference) (read-only)
     hot_path: 'auto'
+    # SCHED_FIFO priority (1-99) of the compiled 1 kHz thread and the middleware's threads (docs/performance.md); the interpreter's threads stay SCHED_OTHER. 0: off. Needs root, CAP_SYS_NICE or an rtprio limit; refused with a WARN otherwise. Not applied on the python path (read-only)
+    realtime_priority: 0
     # Wall time to wait after the subscribers appeared (lets a recorder match every topic) [s] (read-only)
     start_delay: 0.0

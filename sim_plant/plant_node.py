@@ -52,6 +52,7 @@ from ibnlf_ros.nodes.hotpath import (
     run_node,
     stop_requested,
 )
+from ibnlf_ros.nodes.sched import apply_realtime_priority
 from ibnlf_ros.params.ros import declare_schema, read_schema
 
 from .arm import SimulatedArm
@@ -90,6 +91,8 @@ class PlantNode(Node):
         # hot_path compiled: the commands, the integration and the fast topics in a C thread
         self.rt = None
         self.hot_path, why = self._choose_hot_path(values['hot_path'])
+        apply_realtime_priority(values['realtime_priority'], self.rt is not None,
+                                self.get_logger())
         self.state_pub = self.clock_pub = self.ee_pub = self.cmd_sub = None
         self.diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.loop = DirectLoop(self, executor)

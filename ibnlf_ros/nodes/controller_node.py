@@ -68,6 +68,7 @@ from .conversions import (
 )
 from .hotpath import HIGH_RATE_DEPTH, LOSSLESS_QOS, DirectLoop, StartupError, run_node
 from .rt import HotPathUnavailable
+from .sched import apply_realtime_priority
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPIC', 'STATE_TOPICS',
            'STATE_LABELS', 'state_message', 'fill_state', 'PARAMETERS_QOS', 'LATCHED_QOS',
@@ -189,6 +190,8 @@ class ControllerNode(LifecycleNode):
                 self.hot_path, self._hot_path_why = 'error', str(exc)
         elif values['hot_path'] == 'auto':
             self.get_logger().info(f'hot_path auto: python, because {self._hot_path_why}')
+        apply_realtime_priority(values['realtime_priority'], self.rt is not None,
+                                self.get_logger())
         if self.rt is None:
             self.cmd_pub = self.create_publisher(Float64MultiArray,
                                                  '/effort_controller/commands', qos)

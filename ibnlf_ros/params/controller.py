@@ -173,6 +173,11 @@ CONTROLLER_SCHEMA = (
        'robot rrp and law iblf with box_center 0 only: configure fails otherwise), or python '
        '(rclpy and numpy, the reference)',
        read_only=True, choices=('python', 'compiled', 'auto')),
+    _P('realtime_priority', 'int', 0, 'SCHED_FIFO priority (1-99) of the compiled 1 kHz '
+       'thread and the middleware\'s threads (docs/performance.md); the interpreter\'s threads '
+       'stay SCHED_OTHER. 0: off. Needs root, CAP_SYS_NICE or an rtprio limit; refused with '
+       'a WARN otherwise. Not applied on the python path', min=0, max=99,
+       read_only=True),
     _P('autostart', 'bool', True, 'Configure and activate at start-up (lifecycle); false: '
        'wait in the unconfigured state for `ros2 lifecycle set`', read_only=True),
     _P('diagnostics_period', 'double', 1.0, 'Period of /diagnostics', 's', min=0.0,

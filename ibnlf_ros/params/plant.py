@@ -99,6 +99,11 @@ PLANT_SCHEMA = (
        'measurement noise only: the node refuses to start otherwise), or python (rclpy, the '
        'reference)', read_only=True,
        choices=('python', 'compiled', 'auto')),
+    _P('realtime_priority', 'int', 0, 'SCHED_FIFO priority (1-99) of the compiled 1 kHz '
+       'thread and the middleware\'s threads (docs/performance.md); the interpreter\'s threads '
+       'stay SCHED_OTHER. 0: off. Needs root, CAP_SYS_NICE or an rtprio limit; refused with '
+       'a WARN otherwise. Not applied on the python path', min=0, max=99,
+       read_only=True),
     _P('start_delay', 'double', 0.0, 'Wall time to wait after the subscribers appeared (lets a '
        'recorder match every topic)', 's', min=0.0, read_only=True),
 )
