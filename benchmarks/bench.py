@@ -546,9 +546,10 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
                    priority: int = 0) -> dict:
     """The realtime 1 kHz closed loop; ``hot_path`` the controller's path, ``plant_hot_path``
     the plant's, ``priority`` both nodes' ``realtime_priority`` (0: off). Beside the plant's
-    late/missing counts and tick periods: the gaps between the controller's answers (``command_gap_ms``), from their DDS source timestamps (when the
-    controller published them, not when this process took them), taken by a listener here
-    between the first answer and the plant's exit."""
+    late/missing counts and tick periods: the gaps between the controller's answers
+    (``command_gap_ms``), from their DDS source timestamps (when the controller published
+    them, not when this process took them), taken by a listener here between the first
+    answer and the plant's exit."""
     e = Env(domain)
     dur = 3.0 if quick else 10.0
     sent: list[int] = []
