@@ -16,7 +16,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ['BuildError', 'ros_prefix', 'key', 'build', 'build_packaged', 'library_path',
+__all__ = ['BuildError', 'ros_prefix', 'key', 'packaged_key', 'build', 'build_packaged',
+           'library_path',
            'FLAGS', 'LIBS', 'PLANT_LIBS', 'PACKAGED_NAME', 'PLANT_PACKAGED_NAME', 'compiler']
 
 FLAGS = ('-O2', '-shared', '-fPIC', '-ffp-contract=off', '-pthread')
@@ -83,11 +84,22 @@ def sources(engine_c: Path, hotpath_c: Path) -> bytes:
                          f'{hotpath_c} and {engine_c}') from None
 
 
-def key(source: bytes, prefix: Path, libs: tuple = LIBS) -> str:
+def packaged_key(source: bytes, prefix: Path, libs: tuple = LIBS) -> str:
+    """What a packaged library was built from: the sources, the machine, the ROS prefix, the
+    flags and libraries; not the compiler, so that an install without one (a robot's PC), or
+    a shell with another CC, still loads the library the package was built with."""
     h = hashlib.sha256(source)
+    h.update('\0'.join((os.uname().machine, str(prefix), sys.platform) + FLAGS
+                       + tuple(libs)).encode())
+    return h.hexdigest()
+
+
+def key(source: bytes, prefix: Path, libs: tuple = LIBS) -> str:
+    """A cache build's key: ``packaged_key`` and the compiler (name and binary), so that a
+    compiler changed in place gets a library of its own."""
     cc = compiler()
-    h.update('\0'.join((cc, shutil.which(cc) or '', os.uname().machine, str(prefix),
-                        sys.platform) + FLAGS + tuple(libs)).encode())
+    h = hashlib.sha256(packaged_key(source, prefix, libs).encode())
+    h.update('\0'.join((cc, shutil.which(cc) or '')).encode())
     return h.hexdigest()
 
 
@@ -128,24 +140,25 @@ def build_packaged(dest: Path, engine_c: Path, hotpath_c: Path, name: str = PACK
     """Build ``name`` into ``dest`` with its key file (setup.py's build)."""
     source, prefix = sources(engine_c, hotpath_c), ros_prefix()
     target = build(engine_c, hotpath_c, prefix, Path(dest) / name, libs)
-    target.with_suffix('.key').write_text(key(source, prefix, libs) + '\n')
+    target.with_suffix('.key').write_text(packaged_key(source, prefix, libs) + '\n')
     return target
 
 
 def library_path(engine_c: Path, source_c: Path, packaged: Path, cache: Path, stem: str,
                  libs: tuple = LIBS) -> Path:
     """The library of ``source_c`` (+ ``engine_c``): ``packaged`` when its key file matches
-    these sources, compiler, flags and ROS prefix, else ``cache/<stem>-<key>.so``, built
-    there first when missing. BuildError names what is missing."""
+    these sources, flags and ROS prefix (``packaged_key``: whatever the compiler here, or
+    none), else ``cache/<stem>-<key>.so``, built there first when missing. BuildError names
+    what is missing."""
     source = sources(engine_c, source_c)
     prefix = ros_prefix()
-    k = key(source, prefix, libs)
     try:
-        if packaged.with_suffix('.key').read_text().strip() == k and packaged.is_file():
+        if packaged.with_suffix('.key').read_text().strip() == \
+                packaged_key(source, prefix, libs) and packaged.is_file():
             return packaged
     except OSError:
         pass
-    path = Path(cache) / f'{stem}-{k[:20]}.so'
+    path = Path(cache) / f'{stem}-{key(source, prefix, libs)[:20]}.so'
     if not path.is_file():
         build(engine_c, source_c, prefix, path, libs)
     return path
