@@ -24,6 +24,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ..core.controller import _INPUT_NAMES, _check_plausible
 from ..core.supervisor import WARN, Event
 from ..offline.engine.one import CompiledModel
 from ..offline.engine.one import unsupported as _unsupported
@@ -50,6 +51,17 @@ def choose(values: dict) -> tuple[str, str]:
     if why is None:
         return 'compiled', 'hot_path compiled'
     return ('python' if asked == 'auto' else 'error'), why
+
+
+def _domain_reason(r) -> str:
+    """The python path's text for a refused input (``core.controller._check_plausible`` on
+    the same q, dq and reference sample, batched as there): its name and values."""
+    inputs = np.stack([r[k] for k in ('q', 'dq', 'xd', 'dxd', 'ddxd')])[:, None, :]
+    try:
+        _check_plausible(inputs, _INPUT_NAMES)
+    except ValueError as exc:
+        return str(exc)
+    return 'dt must be finite'
 
 
 def _bad_state_reason(r, joints) -> str:
@@ -170,10 +182,11 @@ class CompiledPath:
             for e in events:
                 node._report(e)
             if kind == rt.K_REFUSED:
-                why = ('x_ref: no reference yet' if int(r['code']) == rt.F_NO_REFERENCE else
+                code = int(r['code'])
+                why = ('x_ref: no reference yet' if code == rt.F_NO_REFERENCE else
                        f'x_ref {r["info"][:3].tolist()} leaves the constraint set |x_i| < '
-                       f'kc_i = {node.params.kc.tolist()}' if int(r['code']) == 1 else
-                       'inputs must be finite and within +-1e6')
+                       f'kc_i = {node.params.kc.tolist()}' if code == 1 else
+                       _domain_reason(r))
                 self._fault(f'control step refused: {why}', r)
                 continue
             d = r['d']

@@ -74,6 +74,9 @@ typedef struct {
 
 enum { K_STEP = 0, K_BAD_STATE = 1, K_STALE = 2, K_REFUSED = 3, K_STOPPED = 4 };
 enum { F_HOLD = 1, F_NO_REFERENCE = 2 };
+/* K_REFUSED codes: 1 the reference leaves the box, F_NO_REFERENCE, F_DOMAIN an input not
+ * finite or beyond +-1e6 (the record then carries q, dq and the reference sampled) */
+enum { F_DOMAIN = 3 };
 /* bad JointState codes (info[0]) */
 enum { B_LENGTHS = 1, B_DUPLICATE = 2, B_MISSING = 3, B_NOT_FINITE = 4 };
 
@@ -346,8 +349,18 @@ static void publish(Rt *rt, const double *tau, const char *label)
 }
 
 /* the fault action: zero (or the last) effort, marked as a fault; nothing integrates across */
+static void fault_in(Rt *rt, int kind, i64 stamp, int has_stamp, i64 code,
+                     const double *info, i64 t_now, const double *const *in);
+
 static void fault(Rt *rt, int kind, i64 stamp, int has_stamp, i64 code, const double *info,
                   i64 t_now)
+{
+    fault_in(rt, kind, stamp, has_stamp, code, info, t_now, NULL);
+}
+
+/* fault, with the step's inputs (q, dq, x_d, dx_d, ddx_d) in the record when in != NULL */
+static void fault_in(Rt *rt, int kind, i64 stamp, int has_stamp, i64 code,
+                     const double *info, i64 t_now, const double *const *in)
 {
     RtModel *m = rt->model;
     double tau[3] = {0.0, 0.0, 0.0};
@@ -375,6 +388,13 @@ static void fault(Rt *rt, int kind, i64 stamp, int has_stamp, i64 code, const do
         memcpy(r->tau, tau, sizeof tau);
         if (info != NULL)
             memcpy(r->info, info, sizeof r->info);
+        if (in != NULL) {
+            memcpy(r->q, in[0], sizeof r->q);
+            memcpy(r->dq, in[1], sizeof r->dq);
+            memcpy(r->xd, in[2], sizeof r->xd);
+            memcpy(r->dxd, in[3], sizeof r->dxd);
+            memcpy(r->ddxd, in[4], sizeof r->ddxd);
+        }
         record_push(rt);
     }
 }
@@ -603,7 +623,9 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
                             m->l1, m->E, tau, d);
     if (rc != 0) {
         double inf[6] = {xd[0], xd[1], xd[2], 0, 0, 0};
-        fault(rt, K_REFUSED, stamp, 1, rc, inf, t_now);
+        /* rc 2 (engine.c: an input beyond +-1e6 or not finite) is not F_NO_REFERENCE */
+        const double *in[5] = {q, dq, xd, dxd, ddxd};
+        fault_in(rt, K_REFUSED, stamp, 1, rc == 2 ? F_DOMAIN : rc, inf, t_now, in);
         return;
     }
     t_step = now_ns() - t_step;

@@ -38,6 +38,7 @@ PACKAGED = Path(__file__).with_name(rt_build.PACKAGED_NAME)
 
 K_STEP, K_BAD_STATE, K_STALE, K_REFUSED = 0, 1, 2, 3
 F_HOLD, F_NO_REFERENCE = 1, 2
+F_DOMAIN = 3          # K_REFUSED: an input not finite or beyond +-1e6 (hotpath_rt.c)
 B_LENGTHS, B_DUPLICATE, B_MISSING, B_NOT_FINITE = 1, 2, 3, 4
 R_ACTIVATE, R_DEACTIVATE, R_RESET, R_FREEZE, R_THAW, R_SNAPSHOT, R_STOP, R_CLEAR = \
     1, 2, 4, 8, 16, 32, 64, 128

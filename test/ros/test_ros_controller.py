@@ -218,6 +218,22 @@ def test_bad_joint_states_get_the_fault_action_and_the_node_recovers(rig):
     assert np.all(np.isfinite(back)) and np.any(back != 0.0) and good.shape == back.shape
 
 
+@pytest.mark.parametrize('position', [1e7, 1e300])
+def test_an_implausible_state_is_refused_naming_the_input_and_its_values(rig, position):
+    """A finite joint position beyond +-1e6: the fault action, and the python path's text
+    on both paths (a review found the compiled path saying "no reference yet")."""
+    rig.send_reference()
+    rig.state()
+    tau = rig.state(position=[0.1, 1.2, position])
+    assert np.all(tau == 0.0)
+    want = f'control step refused: q must be within +-1e+06, got [[0.1, 1.2, {position!r}]]'
+    spin_until(rig.ros.executor, lambda: any(
+        want in m for m in rig.diag_messages(DiagnosticStatus.ERROR)),
+        5, f'an ERROR diagnostic saying {want!r}')
+    assert not any('no reference' in m for m in rig.diag_messages(DiagnosticStatus.ERROR))
+    assert np.all(np.isfinite(rig.state())) and np.any(rig.state() != 0.0)
+
+
 @pytest.mark.parametrize('law', ['blf', 'nn'])
 def test_the_law_parameter_runs_a_baseline_through_the_node(ros, tmp_path, law):
     """law:=blf / nn: the node answers with that law's command (the same law offline), not
