@@ -64,18 +64,32 @@ def _domain_reason(r) -> str:
     return 'dt must be finite'
 
 
+def _names_of(r) -> tuple[list[str], bool]:
+    """The names of a JointState refused for them (hotpath_rt.c: each ended by 0x1f, 0x1e
+    when cut), and whether they are all there."""
+    raw = bytes(r['names']).split(b'\0', 1)[0]
+    whole = not raw.endswith(b'\x1e')
+    parts = raw.rstrip(b'\x1e').split(b'\x1f')
+    return [p.decode('utf-8', 'replace') for p in parts[:-1]], whole
+
+
 def _bad_state_reason(r, joints) -> str:
     code, info = int(r['code']), r['info']
     if code == rt.B_LENGTHS:
         return (f'JointState arrays have lengths name={int(info[0])}, position='
                 f'{int(info[1])}, velocity={int(info[2])}; expected all equal')
+    names, whole = _names_of(r)
     if code == rt.B_DUPLICATE:
-        return (f'JointState names one joint more than once (entries {int(info[0])} and '
-                f'{int(info[1])}); expected each name once')
+        if not whole:
+            return (f'JointState names one joint more than once (entries {int(info[0])} and '
+                    f'{int(info[1])}): got names {names} and more; expected each name once')
+        dup = sorted({name for name in names if names.count(name) > 1})
+        return (f'JointState names joints {dup} more than once: got names {names}, '
+                f'expected each name once')           # conversions.joint_state_arrays's
     if code == rt.B_MISSING:
         missing = [j for k, j in enumerate(joints) if int(info[0]) >> k & 1]
-        return (f'JointState lacks joints {missing}: got {int(info[1])} names, expected '
-                f'{list(joints)}')
+        got = names if whole else f'{names} and more ({int(info[1])} in all)'
+        return f'JointState lacks joints {missing}: got names {got}, expected {list(joints)}'
     return (f'JointState not finite: position {info[:3].tolist()}, velocity '
             f'{info[3:].tolist()}')
 

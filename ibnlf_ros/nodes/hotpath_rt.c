@@ -88,6 +88,9 @@ typedef struct {
     double tau[3], xd[3], dxd[3], ddxd[3], q[3], dq[3];
     double info[6];
     OneStep d;
+    /* a JointState refused for its names (B_DUPLICATE, B_MISSING): the names it had, each
+     * ended by '\x1f'; a last '\x1e' when they did not all fit */
+    char names[256];
 } RtRecord;
 
 #define RING 8192                 /* records: 8 s at 1 kHz */
@@ -116,6 +119,8 @@ typedef struct {
     _Atomic i64 refs_head, refs_tail;  /* Python writes head, C tail */
     /* C -> Python */
     RtRecord ring[RING];
+    /* the C thread only: the names of the JointState fault() is recording, or NULL */
+    const rosidl_runtime_c__String__Sequence *bad_names;
     _Atomic i64 ring_head, ring_tail;  /* C writes head, Python tail */
     _Atomic i64 dropped;
     _Atomic i64 retired[RETIRED];  /* ids of trajectories (>0) and models (<0) handed back */
@@ -388,6 +393,20 @@ static void fault_in(Rt *rt, int kind, i64 stamp, int has_stamp, i64 code,
         memcpy(r->tau, tau, sizeof tau);
         if (info != NULL)
             memcpy(r->info, info, sizeof r->info);
+        if (rt->bad_names != NULL) {
+            const rosidl_runtime_c__String__Sequence *ns = rt->bad_names;
+            size_t at = 0;
+            for (size_t i = 0; i < ns->size; i++) {
+                size_t len = ns->data[i].size;
+                if (at + len + 2 > sizeof r->names) {
+                    r->names[at++] = '\x1e';
+                    break;
+                }
+                memcpy(r->names + at, ns->data[i].data, len);
+                at += len;
+                r->names[at++] = '\x1f';
+            }
+        }
         if (in != NULL) {
             memcpy(r->q, in[0], sizeof r->q);
             memcpy(r->dq, in[1], sizeof r->dq);
@@ -569,7 +588,9 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
     if (bad) {
         rt->state_at = t_now;
         rt->have_state_at = 1;
+        rt->bad_names = (bad == B_DUPLICATE || bad == B_MISSING) ? &msg->name : NULL;
         fault(rt, K_BAD_STATE, stamp, 1, bad, info, t_now);
+        rt->bad_names = NULL;
         return;
     }
     /* Supervisor.on_state: dt from the stamps */

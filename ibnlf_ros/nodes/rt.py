@@ -72,7 +72,7 @@ class RtRecord(ctypes.Structure):
                 ('flags', _I64), ('code', _I64), ('step_ns', _I64), ('dt', _D),
                 ('tau', _D * 3), ('xd', _D * 3),
                 ('dxd', _D * 3), ('ddxd', _D * 3), ('q', _D * 3), ('dq', _D * 3),
-                ('info', _D * 6), ('d', OneStep)]
+                ('info', _D * 6), ('d', OneStep), ('names', ctypes.c_char * 256)]
 
 
 # -- the build (rt_build.py) --------------------------------------------------------------

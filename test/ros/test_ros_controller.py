@@ -218,6 +218,26 @@ def test_bad_joint_states_get_the_fault_action_and_the_node_recovers(rig):
     assert np.all(np.isfinite(back)) and np.any(back != 0.0) and good.shape == back.shape
 
 
+@pytest.mark.parametrize('names, want', [
+    (['a', 'b', 'c'], "JointState lacks joints ['joint1', 'joint2', 'joint3']: got names "
+                      "['a', 'b', 'c'], expected ['joint1', 'joint2', 'joint3']"),
+    (['joint1', 'joint1', 'joint3'], "JointState names joints ['joint1'] more than once: got "
+                                     "names ['joint1', 'joint1', 'joint3'], expected each "
+                                     "name once"),
+    ([], "JointState lacks joints ['joint1', 'joint2', 'joint3']: got names [], expected")])
+def test_a_joint_state_refused_for_its_names_names_them(rig, names, want):
+    """The python path's text on both paths: the names received, not only their count (a
+    review found the compiled path saying "got 3 names")."""
+    rig.send_reference()
+    rig.state()
+    n = len(names)
+    tau = rig.state(names=names, position=[0.1] * n, velocity=[0.0] * n)
+    assert np.all(tau == 0.0)
+    spin_until(rig.ros.executor, lambda: any(
+        want in m for m in rig.diag_messages(DiagnosticStatus.ERROR)),
+        5, f'an ERROR diagnostic saying {want!r}')
+
+
 @pytest.mark.parametrize('position', [1e7, 1e300])
 def test_an_implausible_state_is_refused_naming_the_input_and_its_values(rig, position):
     """A finite joint position beyond +-1e6: the fault action, and the python path's text
