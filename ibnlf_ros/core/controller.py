@@ -89,7 +89,8 @@ from .rbf import RBFParams, make_basis
 from .validate import axis_vector, positive_vector
 
 __all__ = ['ControllerParams', 'AdaptiveState', 'StepDiagnostics', 'IblfController',
-           'ADAPTATION_FREEZE', 'SINGULAR_SIGMA', 'DAMPING', 'joint_vector', 'nullspace_projector']
+           'ADAPTATION_FREEZE', 'SINGULAR_SIGMA', 'DAMPING', 'joint_vector', 'nullspace_projector',
+           'check_plausible', 'INPUT_NAMES', 'PLAUSIBLE_LIMIT']
 
 # When the adaptation (22)-(23) stops (the freeze form of anti-windup): 'limits' while tracking
 # is shortened by the effort limits or the box is violated; 'brakes' also while any brake of
@@ -561,18 +562,18 @@ class IblfController:
         """(q, dq, x_ref, dx_ref, ddx_ref) as arrays (N, n) and (N, 3), checked for shape and
         finiteness; for n = 3 one stacked array (5, N, 3)."""
         if self.n_joints != 3:
-            return (*self._stack(values[:2], _INPUT_NAMES[:2], self.n_joints),
-                    *self._stack(values[2:], _INPUT_NAMES[2:], 3))
+            return (*self._stack(values[:2], INPUT_NAMES[:2], self.n_joints),
+                    *self._stack(values[2:], INPUT_NAMES[2:], 3))
         try:
             arr = np.array(values, dtype=float)              # the common case: five (3,)
         except ValueError:
             arr = None
         if arr is None or arr.shape != (5, 3):
-            return self._stack(values, _INPUT_NAMES, 3)
+            return self._stack(values, INPUT_NAMES, 3)
         arr = arr[:, None, :]
         if self.batch != 1:
             arr = np.broadcast_to(arr, (5, self.batch, 3))
-        _check_plausible(arr, _INPUT_NAMES)
+        check_plausible(arr, INPUT_NAMES)
         return arr
 
     def _stack(self, values, names, width: int) -> np.ndarray:
@@ -590,7 +591,7 @@ class IblfController:
             arr = arr[:, None, :]
         if arr.shape[1] != n:
             arr = np.broadcast_to(arr, (len(values), n, width))
-        _check_plausible(arr, names)
+        check_plausible(arr, names)
         return arr
 
 
@@ -637,7 +638,7 @@ def check_dt(dt) -> float:
     return dt
 
 
-def _check_plausible(arr: np.ndarray, names) -> None:
+def check_plausible(arr: np.ndarray, names) -> None:
     """Each of the stacked inputs finite and within +-PLAUSIBLE_LIMIT, else an error
     naming the input and its values."""
     if not np.abs(arr).max() < PLAUSIBLE_LIMIT:       # also catches NaN (max is NaN)
@@ -651,5 +652,5 @@ def _check_plausible(arr: np.ndarray, names) -> None:
 
 # beyond this no joint, velocity or reference is physical, and the law would overflow
 PLAUSIBLE_LIMIT = 1e6
-_INPUT_NAMES = ('q', 'dq', 'x_ref', 'dx_ref', 'ddx_ref')
+INPUT_NAMES = ('q', 'dq', 'x_ref', 'dx_ref', 'ddx_ref')
 _REVOLUTE = np.array([True, True, False])      # the RRP arm: q1, q2 revolute, q3 prismatic

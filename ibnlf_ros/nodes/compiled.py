@@ -24,7 +24,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ..core.controller import _INPUT_NAMES, _check_plausible
+from ..core.controller import INPUT_NAMES, check_plausible
 from ..core.supervisor import WARN, Event
 from ..offline.engine.one import CompiledModel
 from ..offline.engine.one import unsupported as _unsupported
@@ -54,11 +54,11 @@ def choose(values: dict) -> tuple[str, str]:
 
 
 def _domain_reason(r) -> str:
-    """The python path's text for a refused input (``core.controller._check_plausible`` on
+    """The python path's text for a refused input (``core.controller.check_plausible`` on
     the same q, dq and reference sample, batched as there): its name and values."""
     inputs = np.stack([r[k] for k in ('q', 'dq', 'xd', 'dxd', 'ddxd')])[:, None, :]
     try:
-        _check_plausible(inputs, _INPUT_NAMES)
+        check_plausible(inputs, INPUT_NAMES)
     except ValueError as exc:
         return str(exc)
     return 'dt must be finite'

@@ -109,6 +109,8 @@ typedef struct {
     rcl_guard_condition_t guard;
     rcl_wait_set_t ws;
     int entities;                 /* which of the four exist (bits) */
+    int lossless;                 /* lossless_outputs: a full record ring waits, not drops */
+    atomic_llong ring_waits;      /* samples that waited for room in the ring (lossless) */
     pthread_t thread;
     int running;
     /* hand-over, Python -> C */
@@ -321,10 +323,23 @@ static void ref_clear(Rt *rt)
 }
 
 /* ---- output ---- */
+/* A slot for the next record. Full ring: with lossless_outputs (a simulation: the state
+ * topics are KEEP_ALL and must all reach the recorder) wait until the drain made room, so
+ * the sample, and with it a lockstep plant, pauses instead of losing its record; else (a
+ * real arm: the loop never waits for Python) drop and count. A stop request ends the
+ * wait (the record is then dropped and counted). */
 static RtRecord *record_slot(Rt *rt)
 {
     i64 h = atomic_load_explicit(&rt->ring_head, memory_order_relaxed);
     i64 t = atomic_load_explicit(&rt->ring_tail, memory_order_acquire);
+    if (h - t >= RING && rt->lossless) {
+        atomic_fetch_add(&rt->ring_waits, 1);
+        const struct timespec nap = {0, 200000};
+        while (h - t >= RING && rt->running && !(atomic_load(&rt->requests) & R_STOP)) {
+            nanosleep(&nap, NULL);
+            t = atomic_load_explicit(&rt->ring_tail, memory_order_acquire);
+        }
+    }
     if (h - t >= RING) {
         atomic_fetch_add(&rt->dropped, 1);
         return NULL;
@@ -806,6 +821,7 @@ Rt *ibnlf_rt_create(void *node, void *context, const char *const *names, i64 njo
     rt->pub = rcl_get_zero_initialized_publisher();
     rcl_publisher_options_t po = rcl_publisher_get_default_options();
     po.qos = rmw_qos_profile_default;
+    rt->lossless = lossless != 0;
     if (lossless) {
         po.qos.history = RMW_QOS_POLICY_HISTORY_KEEP_ALL;
     } else {
@@ -943,6 +959,7 @@ i64 ibnlf_rt_retired(Rt *rt, i64 *out, i64 max)
 
 /* counters: 0 dropped records, 1 ignored states, 2 taken, 3 published, 4 current model gen,
  * 8 commands that answered a state, 9 that count when ~/save_weights' copy was taken,
+ * 10 samples that waited for room in the record ring (lossless_outputs),
  * 5 errors, 6 running, 7 the command's matched subscriptions */
 i64 ibnlf_rt_counter(Rt *rt, i64 which)
 {
@@ -956,6 +973,7 @@ i64 ibnlf_rt_counter(Rt *rt, i64 which)
     case 6: return rt->running;
     case 8: return atomic_load(&rt->stepped);
     case 9: return atomic_load(&rt->snap_stepped);
+    case 10: return atomic_load(&rt->ring_waits);
     case 7: {
         size_t n = 0;
         if (rcl_publisher_get_subscription_count(&rt->pub, &n) != RCL_RET_OK) {
@@ -1044,6 +1062,14 @@ int ibnlf_rt_push_record(Rt *rt, i64 stamp_ns)
     r->stamp_ns = stamp_ns;
     record_push(rt);
     return 1;
+}
+
+/* Tests: the ring as the thread of a node with lossless_outputs (lossless) sees it while it
+ * runs (running); running 0 is the thread's end, which ends a wait for room. */
+void ibnlf_rt_offline_set(Rt *rt, int lossless, int running)
+{
+    rt->lossless = lossless != 0;
+    rt->running = running != 0;
 }
 
 void ibnlf_rt_offline_free(Rt *rt)

@@ -144,6 +144,7 @@ def _declare(lib) -> None:
             ('ibnlf_rt_offline', _P, []),
             ('ibnlf_rt_sample_reference', ctypes.c_int, [_P, _I64, _P]),
             ('ibnlf_rt_offline_free', None, [_P]),
+            ('ibnlf_rt_offline_set', None, [_P, ctypes.c_int, ctypes.c_int]),
             ('ibnlf_rt_push_record', ctypes.c_int, [_P, _I64]),
             ('ibnlf_rt_time_steps', None, [ctypes.POINTER(RtModel), _I64, _P, _P, _P, _D,
                                            _P])):

@@ -183,12 +183,20 @@ def test_compiled_where_unsupported_refuses_and_auto_falls_back(ros, tmp_path, a
 
 @pytest.mark.slow
 def test_a_reader_stopped_until_the_queue_fills_pauses_the_plant_and_nothing_is_lost(
-        ros, tmp_path, plant_hot_path):
+        ros, tmp_path, monkeypatch):
     """A recorder SIGSTOPped in lockstep until the plant's KEEP_ALL queues (5,000 samples)
     are full: the publish fails, the plant waits and retries (``publish_waits``,
     ``publish_wait_s``, the WARN), and after SIGCONT the run goes on to its end with every
-    state in the bag and at the commander."""
+    state in the bag and at the commander.
+
+    The compiled plant only: the 5,000 samples must be sent within Fast DDS's participant
+    lease (20 s), after which the stopped reader is dropped from the match and nothing waits
+    any more; the python plant under a CI's load sent fewer in that time (a clean-clone run
+    saw 7,000 steps and no wait), so on that path the test measured the machine's speed."""
+    import rosutil
     from test_ros_lossless import _counts
+    plant_hot_path = 'compiled'
+    monkeypatch.setattr(rosutil, 'PLANT_HOT_PATH', plant_hot_path)
     procs = Procs(tmp_path, ros.domain)
     bag = tmp_path / 'bag'
     c = Commander(ros)

@@ -76,3 +76,60 @@ def test_the_node_warns_once_per_change_with_the_number_lost():
         '2 sample records of the compiled hot path dropped (ring full; 7 in all): their '
         'state topics and reports are missing']
     assert all(r.level == compiled.WARN for r in reports)
+
+
+def _push_in_thread(lib, h, stamp):
+    """Push one record from another thread (ctypes lets go of the GIL for the call); the
+    result lands in the returned list when the push returns."""
+    import threading
+    got = []
+    th = threading.Thread(target=lambda: got.append(lib.ibnlf_rt_push_record(h, stamp)),
+                          daemon=True)
+    th.start()
+    return th, got
+
+
+def test_lossless_outputs_a_full_ring_waits_for_the_drain_and_loses_nothing(ring):
+    """lossless_outputs (a simulation, KEEP_ALL state topics): a full ring holds the sample
+    until the drain made room, so the record is kept, not dropped (a clean-clone CI run lost
+    1,081 of 12,001 state records to a slow drain before this)."""
+    lib, h = ring
+    lib.ibnlf_rt_offline_set(h, 1, 1)
+    assert [lib.ibnlf_rt_push_record(h, k) for k in range(RING)] == [1] * RING
+    th, got = _push_in_thread(lib, h, RING)
+    th.join(0.3)
+    assert th.is_alive() and got == []                # waiting for room, not dropped
+    assert lib.ibnlf_rt_counter(h, 10) == 1          # ring_waits
+    seen = drain(lib, h)                               # the drain makes room
+    th.join(10.0)
+    assert got == [1]
+    seen += drain(lib, h) + drain(lib, h) + drain(lib, h)
+    assert seen == list(range(RING + 1))
+    assert lib.ibnlf_rt_counter(h, 0) == 0           # nothing dropped
+
+
+def test_lossless_outputs_the_wait_ends_when_the_thread_stops(ring):
+    """A stop while the ring is full ends the wait: that one record is dropped and counted,
+    and the stop is not held up by a drain that will never come."""
+    lib, h = ring
+    lib.ibnlf_rt_offline_set(h, 1, 1)
+    for k in range(RING):
+        lib.ibnlf_rt_push_record(h, k)
+    th, got = _push_in_thread(lib, h, RING)
+    th.join(0.3)
+    assert th.is_alive()
+    lib.ibnlf_rt_offline_set(h, 1, 0)                  # the thread's end
+    th.join(10.0)
+    assert got == [0]
+    assert lib.ibnlf_rt_counter(h, 0) == 1
+
+
+def test_without_lossless_outputs_a_full_ring_never_waits(ring):
+    """A real arm (lossless_outputs false): the loop never waits for Python; the record is
+    dropped at once and counted."""
+    lib, h = ring
+    lib.ibnlf_rt_offline_set(h, 0, 1)
+    for k in range(RING):
+        lib.ibnlf_rt_push_record(h, k)
+    assert lib.ibnlf_rt_push_record(h, RING) == 0
+    assert lib.ibnlf_rt_counter(h, 0) == 1 and lib.ibnlf_rt_counter(h, 10) == 0
