@@ -20,6 +20,7 @@ keeps its parameters, lifecycle, validation, references, services and diagnostic
 
 from __future__ import annotations
 
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -102,6 +103,11 @@ class CompiledPath:
         self.hp = rt.HotPath(node, joints, lossless, depth)
         self.frozen = False
         self._events: dict[int, tuple] = {}   # gen -> (params entry or None, ParameterEvent)
+        # the executor thread adds to _events, the main thread's drain takes from it: a set
+        # and its entry under one lock, so a record of the new model cannot be drained before
+        # its entry is there, and the drain never iterates while a set adds (a controller
+        # under parameter sets at 1 kHz died of 'dictionary changed size during iteration')
+        self._events_lock = threading.Lock()
         self._gen_seen = 0
         self._hold_peak = None
         self.last_dropped = 0
@@ -116,14 +122,16 @@ class CompiledPath:
         sample, and ``event`` is published stamped with it."""
         self.hp.request(rt.R_CLEAR)
         self._hold_peak = None
-        gen = self.hp.set_model(core, settings)
-        self._events[gen] = (None, event)
+        with self._events_lock:
+            gen = self.hp.set_model(core, settings)
+            self._events[gen] = (None, event)
 
     def new_params(self, core: CompiledModel, entry, settings) -> None:
         values, params, event = entry
         core.set_params(params)
-        gen = self.hp.set_model(core, settings)
-        self._events[gen] = (entry, event)
+        with self._events_lock:
+            gen = self.hp.set_model(core, settings)
+            self._events[gen] = (entry, event)
 
     def add_reference(self, start_ns, traj, peak) -> str | None:
         """None when handed over, else why not."""
@@ -236,8 +244,10 @@ class CompiledPath:
         if gen <= self._gen_seen or stamp < 0:     # (a stale fault has no stamp)
             return
         node = self.node
-        for g in sorted(k for k in self._events if k <= gen):
-            entry, event = self._events.pop(g)
+        with self._events_lock:
+            due = [(g, self._events.pop(g)) for g in sorted(k for k in self._events
+                                                            if k <= gen)]
+        for g, (entry, event) in due:
             if entry is not None:
                 values, params, _ = entry
                 node.params, node.values = params, values

@@ -358,7 +358,8 @@ class ControllerNode(LifecycleNode):
             with self._handoff:
                 self._active = False
             return _S.FAILURE
-        self.get_logger().info('active: publishing efforts on /effort_controller/commands')
+        topic = self.resolve_topic_name('/effort_controller/commands')   # remapped
+        self.get_logger().info(f'active: publishing efforts on {topic}')
         return _S.SUCCESS
 
     def _stop_commanding(self, why: str) -> None:

@@ -311,3 +311,70 @@ def test_raw_intake_takes_a_long_reference_and_refuses_malformed_bytes(rig):
             'malformed CDR at byte' in m and r in m and 'previous one kept' in m
             for m in rig.diag_messages(DiagnosticStatus.WARN)), 30, f'the refusal ({reason})')
         assert np.array_equal(rig.state(), held)
+
+
+@pytest.fixture
+def procs(ros, tmp_path):
+    p = Procs(tmp_path, ros.domain)
+    yield p
+    p.stop_all()
+
+
+def test_a_remapped_command_topic_is_where_the_efforts_go_and_what_the_log_names(ros, procs):
+    """``-r /effort_controller/commands:=/arm/commands`` (a ros2_control controller of
+    another name): the efforts are published there, on both paths, and the "active" line
+    names the remapped topic, not the default one (a review found the default named)."""
+    procs.start('controller', 'controller', '--ros-args',
+                '-r', '/effort_controller/commands:=/arm/commands',
+                '-p', 'effort_limit:=[1000.0, 1000.0, 1000.0]', '-p', 'state_timeout:=600.0')
+    n = ros.node
+    cmds, default = [], []
+    n.create_subscription(Float64MultiArray, '/arm/commands', cmds.append, 100)
+    n.create_subscription(Float64MultiArray, '/effort_controller/commands', default.append, 100)
+    states = n.create_publisher(JointState, '/joint_states', 10)
+    ref = n.create_publisher(MultiDOFJointTrajectory, '/ibnlf_controller/reference', REF_QOS)
+    spin_until(ros.executor, lambda: states.get_subscription_count() > 0 and
+               ref.get_subscription_count() > 0, 30, 'the controller')
+    x = np.array([[0.2, 0.9, 0.8]])
+    ref.publish(trajectory_to_msg(0, np.array([0.0]), x, 0 * x, 0 * x))
+    k = 0
+
+    def answered():
+        nonlocal k
+        k += 1
+        m = JointState()
+        m.header.stamp = ns_to_time(k * 1_000_000)
+        m.name = JOINTS
+        m.position = [float(v) for v in Q0]
+        m.velocity = [0.0, 0.0, 0.0]
+        states.publish(m)
+        return any(command_stamp(c) is not None for c in cmds)
+
+    spin_until(ros.executor, answered, 30, 'a command on /arm/commands')
+    assert default == []
+    assert 'active: publishing efforts on /arm/commands' in procs.log('controller')
+
+
+@pytest.mark.slow
+def test_parameter_sets_back_to_back_while_it_controls_never_stop_the_node(rig):
+    """Gain sets sent as fast as the controller answers them (up to 20 unanswered), one
+    beside every state: every state is answered, the node stays up, and its log has no
+    traceback. (With the compiled path the drain iterated the pending sets while the
+    executor thread added one: the controller died of 'dictionary changed size during
+    iteration' under the blackout benchmark's 1 kHz sets.)"""
+    rig.send_reference()
+    pending, sets = [], 0
+    for k in range(1500):
+        pending = [f for f in pending if not f.done()]
+        if len(pending) < 20:
+            g = 1.0 + 0.1 * (k % 2)
+            pending.append(rig.set_atomic.call_async(SetParametersAtomically.Request(
+                parameters=[_dparam('kw', [100.0 * g, 10.0 * g, 10.0 * g]),
+                            _dparam('kz', [5.0 * g] * 3)])))
+            sets += 1
+        rig.state()                           # asserts exactly one answer per state
+    spin_until(rig.ros.executor, lambda: all(f.done() for f in pending), 30,
+               'the last sets to be answered')
+    assert rig.procs.procs['controller'].poll() is None, rig.procs.log('controller')[-2000:]
+    assert 'Traceback' not in rig.procs.log('controller')
+    assert sets > 100
