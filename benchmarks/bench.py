@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import platform
@@ -128,28 +129,45 @@ def _test_node(domain):
 def _round_trips(node, ex, ping_topic, pong_topic, make_msg, n, wait_subs=1):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
-    got = []
-    node.create_subscription(Float64MultiArray, pong_topic, got.append, 10)
+    # Only a count of the answers is kept, the entities go at the end, and the collector is
+    # off while timing: a benchmark that kept every answer of every phase (and a subscription
+    # per phase) measured its own gen-2 collections, 100-500 ms by the last phases, as gaps.
+    got = [0]
+
+    def answered(_msg):
+        got[0] += 1
+
+    sub = node.create_subscription(Float64MultiArray, pong_topic, answered, 10)
     pub = node.create_publisher(JointState, ping_topic, 10)
-    end = time.monotonic() + 30
-    while pub.get_subscription_count() < wait_subs or node.count_publishers(pong_topic) < 1:
-        ex.spin_once(timeout_sec=0.05)
-        if time.monotonic() > end:
-            raise RuntimeError(f'no peer on {ping_topic}/{pong_topic}')
-    time.sleep(0.5)
-    rtt = []
-    for k in range(n + 50):
-        m = make_msg(k)
-        before = len(got)
-        t0 = time.perf_counter()
-        pub.publish(m)
-        while len(got) == before:
-            ex.spin_once(timeout_sec=0.5)
-            if time.perf_counter() - t0 > 2.0:
-                raise RuntimeError('lost a round trip')
-        if k >= 50:                        # warm-up
-            rtt.append(time.perf_counter() - t0)
-    return rtt
+    try:
+        end = time.monotonic() + 30
+        while pub.get_subscription_count() < wait_subs or node.count_publishers(pong_topic) < 1:
+            ex.spin_once(timeout_sec=0.05)
+            if time.monotonic() > end:
+                raise RuntimeError(f'no peer on {ping_topic}/{pong_topic}')
+        time.sleep(0.5)
+        msgs = [make_msg(k) for k in range(n + 50)]
+        rtt = []
+        gc.collect()
+        gc.disable()
+        try:
+            for k, m in enumerate(msgs):
+                before = got[0]
+                t0 = time.perf_counter()
+                pub.publish(m)
+                while got[0] == before:
+                    ex.spin_once(timeout_sec=0.5)
+                    if time.perf_counter() - t0 > 2.0:
+                        raise RuntimeError(f'lost a round trip: no answer on {pong_topic} to '
+                                           f'message {k} within 2 s')
+                if k >= 50:                        # warm-up
+                    rtt.append(time.perf_counter() - t0)
+        finally:
+            gc.enable()
+        return rtt
+    finally:
+        node.destroy_subscription(sub)
+        node.destroy_publisher(pub)
 
 
 def _joint_state(k):

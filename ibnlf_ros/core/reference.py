@@ -61,6 +61,7 @@ _HERMITE = {
     3: np.array([[1, 0, -3, 2], [0, 1, -2, 1], [0, 0, 3, -2], [0, 0, -1, 1]], float),
     1: np.array([[1, -1], [0, 1]], float),
 }
+_HERMITE_T = {n: np.ascontiguousarray(m.T) for n, m in _HERMITE.items()}
 
 
 class PointTrajectory:
@@ -89,23 +90,21 @@ class PointTrajectory:
         if np.any(np.diff(t) <= 0.0):
             raise ReferenceError_(f'time_from_start must increase strictly, got {t.tolist()}')
         self.t, self.x, self.v, self.a = t, x, v, a
-        # per segment k: coefficients (n+1, 3) of x(s) = sum_j c_j s^j, s = (t - t_k) / h_k
+        # per segment k: coefficients (n+1, 3) of x(s) = sum_j c_j s^j, s = (t - t_k) / h_k,
+        # computed from the points when needed (``_segment_coef``), never kept: a 100,000-point
+        # quintic's table is 14 MB, which the controller would hold as long as the trajectory
+        # is in force. Checked here once, for every segment, and dropped.
         if t.size > 1:
             h = np.diff(t)[:, None]
-            with np.errstate(over='ignore', invalid='ignore'):
-                p0, p1, v0, v1, a0, a1 = x[:-1], x[1:], v[:-1] * h, v[1:] * h, \
-                    a[:-1] * h * h, a[1:] * h * h
-                data = {5: [p0, v0, a0, p1, v1, a1], 3: [p0, v0, p1, v1],
-                        1: [p0, p1]}[self.degree]
-                self._coef = np.einsum('ij,kic->kjc', _HERMITE[self.degree],
-                                       np.stack(data, 1))
-            if not np.isfinite(self._coef).all():
-                k = int(np.flatnonzero(~np.isfinite(self._coef).all(axis=(1, 2)))[0])
+            self._h = np.ascontiguousarray(h[:, 0])
+            coef = self._coef
+            if not np.isfinite(coef).all():
+                k = int(np.flatnonzero(~np.isfinite(coef).all(axis=(1, 2)))[0])
                 raise ReferenceError_(f'segment {k} (points {k} and {k + 1}) overflows: velocity '
                                       f'x duration or acceleration x duration^2 beyond the range '
                                       f'of a double; expected velocities, accelerations and '
                                       f'durations of a physical motion')
-            self._h = np.ascontiguousarray(h[:, 0])
+            del coef
             # the scalar sample reads single floats: memoryviews give Python floats without
             # a list of K float objects (a 100,000-point tolist holds the GIL for ms, and its
             # objects stay in the interpreter's arenas after the trajectory is gone)
@@ -121,6 +120,24 @@ class PointTrajectory:
         if '_h' in state:
             self._h_list = memoryview(self._h)
             self._t_list = memoryview(np.ascontiguousarray(self.t))
+
+    def _segment_coef(self, k):
+        """Power-basis coefficients (..., n+1, 3) of segment(s) ``k`` (an int or an index
+        array) from its points: the Hermite basis applied to (p0, h v0, h^2 a0, p1, h v1,
+        h^2 a1) (quintic), (p0, h v0, p1, h v1) (cubic) or (p0, p1) (linear)."""
+        x, v, a = self.x, self.v, self.a
+        k1 = k + 1
+        h = self._h[k][..., None]
+        with np.errstate(over='ignore', invalid='ignore'):
+            data = {5: lambda: [x[k], v[k] * h, a[k] * h * h, x[k1], v[k1] * h, a[k1] * h * h],
+                    3: lambda: [x[k], v[k] * h, x[k1], v[k1] * h],
+                    1: lambda: [x[k], x[k1]]}[self.degree]()
+            return np.einsum('ij,...ic->...jc', _HERMITE[self.degree], np.stack(data, -2))
+
+    @property
+    def _coef(self) -> np.ndarray:
+        """Every segment's coefficients (K-1, n+1, 3): a temporary, built on each call."""
+        return self._segment_coef(np.arange(self.t.size - 1))
 
     @property
     def end_time(self) -> float:
@@ -142,7 +159,7 @@ class PointTrajectory:
         sp = s[..., None] ** j                                        # s^j
         dsp = np.where(j > 0, j * s[..., None] ** np.maximum(j - 1, 0), 0.0)
         ddsp = np.where(j > 1, j * (j - 1) * s[..., None] ** np.maximum(j - 2, 0), 0.0)
-        c = self._coef[k]                                             # (..., n+1, 3)
+        c = self._segment_coef(k)                                         # (..., n+1, 3)
         x = np.einsum('...j,...jc->...c', sp, c)
         dx = np.einsum('...j,...jc->...c', dsp, c) / h[..., None]
         ddx = np.einsum('...j,...jc->...c', ddsp, c) / (h * h)[..., None]
@@ -166,8 +183,16 @@ class PointTrajectory:
         sp = [s ** j for j in range(n + 1)]
         dsp = [0.0] + [j * sp[j - 1] for j in range(1, n + 1)]
         ddsp = [0.0, 0.0] + [j * (j - 1) * sp[j - 2] for j in range(2, n + 1)]
-        c = self._coef[k]
-        basis = np.array([sp, dsp, ddsp]) @ c                       # (3, 3): x, h dx, h^2 ddx
+        # the Hermite data of segment k, (n+1, 3) in _HERMITE's row order, then
+        # (powers of s) @ H^T @ data: the segment's polynomial without its coefficient table
+        d = np.empty((n + 1, 3))
+        step = (n + 1) // 2
+        d[0::step] = self.x[k:k + 2]
+        if n >= 3:
+            d[1::step] = self.v[k:k + 2] * h
+        if n == 5:
+            d[2::step] = self.a[k:k + 2] * h * h
+        basis = (np.array([sp, dsp, ddsp]) @ _HERMITE_T[n]) @ d      # (3, 3): x, h dx, h^2 ddx
         return basis[0], basis[1] / h, basis[2] / (h * h)
 
     @functools.cached_property

@@ -150,6 +150,11 @@ class CompiledPath:
             return p
         return self._hold_peak if p is None else np.maximum(p, self._hold_peak)
 
+    def last_x(self):
+        """The x of the last sample stepped, or None: current to the last command sent
+        (node._x_last waits for the drain, up to DRAIN_PERIOD behind)."""
+        return self.hp.last_x()
+
     def reference_active(self) -> bool:
         return self.hp.pending_references() > 0 or self._hold_peak is not None
 

@@ -457,7 +457,11 @@ class ControllerNode(LifecycleNode):
             return [str(exc)]
         with self._handoff:
             peak = _peak(self._ref_peak, self._inbox_peak)
-        x = None if self._x_last is None else self._x_last - p.box_center
+        x_now = self._x_last
+        if self.rt is not None:        # the C thread's, not the drain's (10 ms behind)
+            x_rt = self.rt.last_x()
+            x_now = x_rt if x_rt is not None else x_now
+        x = None if x_now is None else x_now - p.box_center
         return self.sup.check_parameters(p.kc, x, peak)
 
     def _on_params_set(self, params) -> None:

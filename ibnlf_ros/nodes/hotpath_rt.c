@@ -68,7 +68,8 @@ typedef struct {
     i64 degree;
     const double *t;             /* (npts,) */
     const double *x;             /* (npts, 3) */
-    const double *coef;          /* (npts - 1, degree + 1, 3) */
+    const double *v;             /* (npts, 3), zeros below the cubic */
+    const double *a;             /* (npts, 3), zeros below the quintic */
     const double *h;             /* (npts - 1,) */
 } RtTraj;
 
@@ -130,6 +131,10 @@ typedef struct {
     _Atomic i64 ignored, taken, published, current_gen, errors;
     _Atomic i64 stepped;          /* commands that answered a state (Python's samples) */
     _Atomic i64 snap_stepped;     /* stepped when ~/save_weights' copy was taken */
+    /* the x of the last sample stepped, for parameter checks (ibnlf_rt_last_x): a seqlock,
+     * written by the C thread before its command goes out, odd while it writes */
+    _Atomic i64 x_seq;
+    _Atomic double x_last[3];
     pthread_mutex_t mu;
     pthread_cond_t cv;            /* requests served */
     char error[1100];
@@ -222,7 +227,41 @@ static void traj_sample(const RtTraj *tr, double t, double *x, double *dx, doubl
         ddsp[1] = 0.0;
     for (i64 j = 2; j <= deg; j++)
         ddsp[j] = (double)(j * (j - 1)) * sp[j - 2];
-    const double *c = tr->coef + k * (deg + 1) * 3;
+    /* the segment's power-basis coefficients from its points, as
+     * PointTrajectory._segment_coef: c_j = sum_i H[i][j] d_i, d the Hermite data */
+    static const double H5[6][6] = {{1, 0, 0, -10, 15, -6}, {0, 1, 0, -6, 8, -3},
+                                    {0, 0, .5, -1.5, 1.5, -.5}, {0, 0, 0, 10, -15, 6},
+                                    {0, 0, 0, -4, 7, -3}, {0, 0, 0, .5, -1, .5}};
+    static const double H3[4][4] = {{1, 0, -3, 2}, {0, 1, -2, 1}, {0, 0, 3, -2},
+                                    {0, 0, -1, 1}};
+    static const double H1[2][2] = {{1, -1}, {0, 1}};
+    double d[6][3], c[6 * 3];
+    const double *x0 = tr->x + 3 * k, *x1 = x0 + 3;
+    for (int a = 0; a < 3; a++) {
+        if (deg == 5) {
+            d[0][a] = x0[a];
+            d[1][a] = tr->v[3 * k + a] * h;
+            d[2][a] = tr->a[3 * k + a] * h * h;
+            d[3][a] = x1[a];
+            d[4][a] = tr->v[3 * k + 3 + a] * h;
+            d[5][a] = tr->a[3 * k + 3 + a] * h * h;
+        } else if (deg == 3) {
+            d[0][a] = x0[a];
+            d[1][a] = tr->v[3 * k + a] * h;
+            d[2][a] = x1[a];
+            d[3][a] = tr->v[3 * k + 3 + a] * h;
+        } else {
+            d[0][a] = x0[a];
+            d[1][a] = x1[a];
+        }
+    }
+    for (i64 j = 0; j <= deg; j++)
+        for (int a = 0; a < 3; a++) {
+            double acc = 0.0;
+            for (i64 i = 0; i <= deg; i++)
+                acc += (deg == 5 ? H5[i][j] : deg == 3 ? H3[i][j] : H1[i][j]) * d[i][a];
+            c[j * 3 + a] = acc;
+        }
     for (int a = 0; a < 3; a++) {
         double b0 = 0.0, b1 = 0.0, b2 = 0.0;
         for (i64 j = 0; j <= deg; j++) {
@@ -668,6 +707,14 @@ static void on_state(Rt *rt, const sensor_msgs__msg__JointState *msg)
     char label[48];
     snprintf(label, sizeof label, "stamp=%lld", (long long)stamp);
     memcpy(rt->last_cmd, tau, sizeof tau);
+    {   /* before the command: whoever has the command can check a kc against its x */
+        i64 sq = atomic_load_explicit(&rt->x_seq, memory_order_relaxed);
+        atomic_store_explicit(&rt->x_seq, sq + 1, memory_order_relaxed);
+        atomic_thread_fence(memory_order_release);
+        for (int a = 0; a < 3; a++)
+            atomic_store_explicit(&rt->x_last[a], d->x[a], memory_order_relaxed);
+        atomic_store_explicit(&rt->x_seq, sq + 2, memory_order_release);
+    }
     publish(rt, tau, label);
     atomic_fetch_add(&rt->stepped, 1);
     if (r != NULL) {
@@ -933,6 +980,22 @@ int ibnlf_rt_request(Rt *rt, unsigned req, double wait_s)
     }
     pthread_mutex_unlock(&rt->mu);
     return ok;
+}
+
+/* The x of the last sample stepped into out[3]: 1, or 0 before the first. Any thread; it
+ * never blocks the C thread (it retries while a write is under way). */
+int ibnlf_rt_last_x(Rt *rt, double *out)
+{
+    for (;;) {
+        i64 s1 = atomic_load_explicit(&rt->x_seq, memory_order_acquire);
+        if (s1 & 1)
+            continue;
+        for (int a = 0; a < 3; a++)
+            out[a] = atomic_load_explicit(&rt->x_last[a], memory_order_relaxed);
+        atomic_thread_fence(memory_order_acquire);
+        if (atomic_load_explicit(&rt->x_seq, memory_order_relaxed) == s1)
+            return s1 != 0;
+    }
 }
 
 /* C -> Python: up to max records into out; how many */

@@ -64,7 +64,7 @@ class RtModel(ctypes.Structure):
 
 class RtTraj(ctypes.Structure):
     _fields_ = [('id', _I64), ('start_ns', _I64), ('start_now', _I64), ('npts', _I64),
-                ('degree', _I64), ('t', _P), ('x', _P), ('coef', _P), ('h', _P)]
+                ('degree', _I64), ('t', _P), ('x', _P), ('v', _P), ('a', _P), ('h', _P)]
 
 
 class RtRecord(ctypes.Structure):
@@ -134,6 +134,7 @@ def _declare(lib) -> None:
             ('ibnlf_rt_add_reference', ctypes.c_int, [_P, ctypes.POINTER(RtTraj)]),
             ('ibnlf_rt_request', ctypes.c_int, [_P, ctypes.c_uint, _D]),
             ('ibnlf_rt_drain', _I64, [_P, _P, _I64]),
+            ('ibnlf_rt_last_x', ctypes.c_int, [_P, _P]),
             ('ibnlf_rt_retired', _I64, [_P, _P, _I64]),
             ('ibnlf_rt_counter', _I64, [_P, _I64]),
             ('ibnlf_rt_stop', None, [_P]),
@@ -163,10 +164,13 @@ def trajectory_record(traj, start_ns: int | None, tid: int):
                start_now=int(start_ns is None), npts=t.size, degree=int(traj.degree),
                t=t.ctypes.data, x=x.ctypes.data)
     if t.size > 1:
-        coef = np.ascontiguousarray(traj._coef, dtype=float)
+        # the points, not a coefficient table: the C thread builds a segment's polynomial
+        # when it samples it, as PointTrajectory does (no 14 MB table per 100,000 points)
+        v = np.ascontiguousarray(traj.v, dtype=float)
+        a = np.ascontiguousarray(traj.a, dtype=float)
         h = np.ascontiguousarray(traj._h, dtype=float)
-        keep += [coef, h]
-        r.coef, r.h = coef.ctypes.data, h.ctypes.data
+        keep += [v, a, h]
+        r.v, r.a, r.h = v.ctypes.data, a.ctypes.data, h.ctypes.data
     return r, keep
 
 
@@ -247,6 +251,14 @@ class HotPath:
 
     def pending_references(self) -> int:
         return len(self._trajs)
+
+    def last_x(self):
+        """The x of the last sample stepped (None before the first), read from the C thread
+        without waiting for the drain: it is there before that sample's command goes out."""
+        out = np.zeros(3)
+        if self.h is None:                      # destroyed
+            return None
+        return out if self.lib.ibnlf_rt_last_x(self.h, out.ctypes.data) else None
 
     def peak(self):
         """max |x_d| of the trajectories handed over and not yet replaced (None: none)."""

@@ -208,3 +208,24 @@ def test_check_inside_counts_a_nan_bound_as_outside():
             return np.array([math.nan, 0.0, 0.0])
     with pytest.raises(ReferenceError_, match=r'on axis \[1\]: max \|x_d\| = \[nan'):
         check_inside(Broken(), [1.0, 1.0, 1.0])
+
+
+def test_a_trajectory_in_force_holds_its_points_and_no_coefficient_table():
+    """A 100,000-point quintic held by the controller costs its points (t, x, v, a) and the
+    segment durations, 11 doubles a point (8.8 MB), not a coefficient table besides
+    (18 more doubles a point: the controller's RSS grew by 38-42 MB per such reference
+    with it, against issue 19's 30 MB); sampling builds a segment's polynomial from its
+    points and agrees with the whole-table evaluation."""
+    rng = np.random.default_rng(7)
+    n = 100_000
+    tr = _trajectory(rng, n, 5)
+    held = sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray))
+    assert held <= 11 * 8 * n, f'{held / 1e6:.1f} MB held, expected at most {11 * 8 * n / 1e6}'
+    ts = rng.uniform(tr.t[0], tr.t[-1], 200)
+    coef = tr._coef                                  # the table, built for this check only
+    for t in ts:
+        k = int(np.searchsorted(tr.t, t, side='right') - 1)
+        s = (t - tr.t[k]) / tr._h[k]
+        want = sum(coef[k, j] * s ** j for j in range(6))
+        x, _, _ = tr.sample(float(t))
+        assert np.allclose(x, want, rtol=1e-12, atol=1e-12)
