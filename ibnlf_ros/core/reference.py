@@ -61,7 +61,6 @@ _HERMITE = {
     3: np.array([[1, 0, -3, 2], [0, 1, -2, 1], [0, 0, 3, -2], [0, 0, -1, 1]], float),
     1: np.array([[1, -1], [0, 1]], float),
 }
-_HERMITE_T = {n: np.ascontiguousarray(m.T) for n, m in _HERMITE.items()}
 
 
 class PointTrajectory:
@@ -183,8 +182,10 @@ class PointTrajectory:
         sp = [s ** j for j in range(n + 1)]
         dsp = [0.0] + [j * sp[j - 1] for j in range(1, n + 1)]
         ddsp = [0.0, 0.0] + [j * (j - 1) * sp[j - 2] for j in range(2, n + 1)]
-        # the Hermite data of segment k, (n+1, 3) in _HERMITE's row order, then
-        # (powers of s) @ H^T @ data: the segment's polynomial without its coefficient table
+        # the Hermite data of segment k, (n+1, 3) in _HERMITE's row order, then its
+        # coefficients H^T data (as _segment_coef), then the powers of s: the coefficients
+        # first, so that a held point's higher ones are exactly 0 and it samples exactly
+        # (powers @ H^T first gives weights that sum to 1 only to the last bit: a jitter)
         d = np.empty((n + 1, 3))
         step = (n + 1) // 2
         d[0::step] = self.x[k:k + 2]
@@ -192,7 +193,8 @@ class PointTrajectory:
             d[1::step] = self.v[k:k + 2] * h
         if n == 5:
             d[2::step] = self.a[k:k + 2] * h * h
-        basis = (np.array([sp, dsp, ddsp]) @ _HERMITE_T[n]) @ d      # (3, 3): x, h dx, h^2 ddx
+        c = np.einsum('ij,ic->jc', _HERMITE[n], d)
+        basis = np.array([sp, dsp, ddsp]) @ c                    # (3, 3): x, h dx, h^2 ddx
         return basis[0], basis[1] / h, basis[2] / (h * h)
 
     @functools.cached_property

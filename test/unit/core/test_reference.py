@@ -229,3 +229,22 @@ def test_a_trajectory_in_force_holds_its_points_and_no_coefficient_table():
         want = sum(coef[k, j] * s ** j for j in range(6))
         x, _, _ = tr.sample(float(t))
         assert np.allclose(x, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('degree', [1, 3, 5])
+def test_a_held_point_samples_exactly_at_every_time(degree):
+    """A reference that holds a setpoint (every point the same, zero velocity and
+    acceleration) samples exactly that point, with velocity and acceleration exactly 0, at
+    every time and by both the scalar and the array path: a held arm's command must not
+    jitter in its last bits (a review's bit-exact check saw 2,000 distinct samples of one
+    held point when the Hermite weights were summed before the data)."""
+    t = np.arange(3001) * 0.01
+    x = np.tile([0.2, 0.6, 0.8], (3001, 1))
+    v = None if degree == 1 else 0 * x
+    a = None if degree < 5 else 0 * x
+    tr = PointTrajectory(t, x, v, a)
+    ts = np.linspace(0.0013, 29.99, 500)
+    for got in [tr.sample(float(s)) for s in ts] + [tr.sample(ts)]:
+        xs, dx, ddx = (np.reshape(g, (-1, 3)) for g in got)
+        assert np.array_equal(xs, np.broadcast_to(x[0], xs.shape)), xs[xs != x[0]][:3]
+        assert not dx.any() and not ddx.any()
