@@ -87,6 +87,7 @@ class Env:
         log = open(self.tmp / f'{name}.log', 'w')
         p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=self.env,
                              start_new_session=True)
+        p.name, p.log_path = name, self.tmp / f'{name}.log'
         self.procs.append(p)
         return p
 
@@ -126,7 +127,14 @@ def _test_node(domain):
         rclpy.try_shutdown(context=ctx)
 
 
-def _round_trips(node, ex, ping_topic, pong_topic, make_msg, n, wait_subs=1):
+def _dead(procs) -> str:
+    """Which of the benchmark's processes has exited, with its status and log, or ''."""
+    gone = [p for p in procs if p.poll() is not None]
+    return ''.join(f'; {p.name} exited with {p.returncode} (log: {p.log_path})' for p in gone)
+
+
+def _round_trips(node, ex, ping_topic, pong_topic, make_msg, n, wait_subs=1, procs=(),
+                 sent_at=None, min_seconds=0.0):
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
     # Only a count of the answers is kept, the entities go at the end, and the collector is
@@ -144,14 +152,19 @@ def _round_trips(node, ex, ping_topic, pong_topic, make_msg, n, wait_subs=1):
         while pub.get_subscription_count() < wait_subs or node.count_publishers(pong_topic) < 1:
             ex.spin_once(timeout_sec=0.05)
             if time.monotonic() > end:
-                raise RuntimeError(f'no peer on {ping_topic}/{pong_topic}')
+                raise RuntimeError(f'no peer on {ping_topic}/{pong_topic} within 30 s'
+                                   f'{_dead(procs)}')
         time.sleep(0.5)
         msgs = [make_msg(k) for k in range(n + 50)]
         rtt = []
         gc.collect()
         gc.disable()
         try:
-            for k, m in enumerate(msgs):
+            k, began = 0, time.perf_counter()
+            # n answers, and at least min_seconds (a disturbance that comes every 1.5 s must
+            # come during the timed phase, not only before or after it)
+            while k < len(msgs) or time.perf_counter() - began < min_seconds:
+                m = msgs[k] if k < len(msgs) else make_msg(k)   # built before the timing
                 before = got[0]
                 t0 = time.perf_counter()
                 pub.publish(m)
@@ -159,9 +172,12 @@ def _round_trips(node, ex, ping_topic, pong_topic, make_msg, n, wait_subs=1):
                     ex.spin_once(timeout_sec=0.5)
                     if time.perf_counter() - t0 > 2.0:
                         raise RuntimeError(f'lost a round trip: no answer on {pong_topic} to '
-                                           f'message {k} within 2 s')
+                                           f'message {k} within 2 s{_dead(procs)}')
                 if k >= 50:                        # warm-up
                     rtt.append(time.perf_counter() - t0)
+                    if sent_at is not None:        # wall time, to match other logs
+                        sent_at.append(time.time() - (time.perf_counter() - t0))
+                k += 1
         finally:
             gc.enable()
         return rtt
@@ -192,9 +208,10 @@ def bench_pingpong(quick: bool, domain: int) -> dict:
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                  '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0'], 'controller')
         with _test_node(domain) as (node, ex):
-            bare = _round_trips(node, ex, '/bench/ping', '/bench/pong', _joint_state, n)
+            bare = _round_trips(node, ex, '/bench/ping', '/bench/pong', _joint_state, n,
+                                procs=e.procs)
             ctl = _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
-                               _joint_state, n)
+                               _joint_state, n, procs=e.procs)
     finally:
         e.stop_all()
     b, c = stats(bare), stats(ctl)
@@ -288,7 +305,25 @@ def bench_executors(quick: bool, domain: int) -> dict:
     return out
 
 
-def bench_blackout(quick: bool, domain: int, hot_path: str = 'python') -> dict:
+def _wait_started(d, procs, timeout: float = 60.0) -> None:
+    """Until disturb.py says its disturbance begins (a 100,000-point reference takes it
+    seconds to build: the phase measured nothing when it was timed from a fixed 2 s; a
+    reference phase's first reference goes out 1 s after, inside the timed phase)."""
+    end = time.monotonic() + timeout
+    while 'started' not in d.log_path.read_text():
+        if time.monotonic() > end or d.poll() is not None:
+            raise RuntimeError(f'{d.name} did not start its disturbance within {timeout:.0f} s'
+                               f'{_dead(procs)}')
+        time.sleep(0.05)
+    time.sleep(0.2)
+
+
+BLACKOUT_PHASES = ('params', 'reference', 'services', 'save', 'params_1khz', 'services_tight',
+                   'reference_30s')
+
+
+def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
+                   phases=BLACKOUT_PHASES) -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
     the same run) and while benchmarks/disturb.py sends parameter sets, 100k-point
@@ -303,23 +338,30 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python') -> dict:
                        '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0',
                        '-p', f'hot_path:={hot_path}'], 'controller')
         with _test_node(domain) as (node, ex):
-            for phase in ('none', 'params', 'reference', 'services', 'save', 'params_1khz',
-                          'services_tight', 'reference_30s', 'none_again'):
+            for phase in ('none', *phases, 'none_again'):
                 rss0 = _rss_mb(ctl.pid)
                 d = None
                 if phase not in ('none', 'none_again'):
                     d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), phase,
                                  '600'], f'disturb-{phase}')
-                    time.sleep(2.0)                    # let it connect and start
+                    _wait_started(d, [ctl, d])
                 k0 = {'none': 0, 'params': 1, 'reference': 2, 'services': 3, 'save': 5,
                       'none_again': 9, 'params_1khz': 6, 'services_tight': 7,
                       'reference_30s': 8}
+                sent_at: list = []
+                # three references at least (every 1.5 s / 0.5 s), whatever the round trip
                 rtt = _round_trips(node, ex, '/joint_states', '/effort_controller/commands',
-                                   lambda k, base=k0[phase] * 10**7: _joint_state(base + k), n)
+                                   lambda k, base=k0[phase] * 10**7: _joint_state(base + k), n,
+                                   procs=[p for p in (ctl, d) if p is not None],
+                                   sent_at=sent_at,
+                                   min_seconds={'reference': 5.0,
+                                                'reference_30s': 2.5}.get(phase, 0.0))
                 if d is not None:
                     os.killpg(d.pid, signal.SIGINT)
                     d.wait(15)
                 st = stats(rtt)
+                # when the worst gap began (Unix time), to set beside the disturber's log
+                st['max_at_unix'] = sent_at[int(np.argmax(rtt))]
                 if phase.startswith('reference'):       # VmRSS of the controller process
                     # after a few more samples: the one after a hand-off drops the replaced
                     # trajectory (until then both are held)
@@ -335,8 +377,7 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python') -> dict:
     # the baseline is taken before and after the disturbed phases; the worse one counts
     base = max(out['none']['max_us'], out['none_again']['max_us'])
     base99 = max(out['none']['p99_us'], out['none_again']['p99_us'])
-    for phase in ('params', 'reference', 'services', 'save', 'params_1khz', 'services_tight',
-                  'reference_30s'):
+    for phase in phases:
         out[phase]['added_worst_gap_ms'] = (out[phase]['max_us'] - base) / 1e3
         out[phase]['added_p99_gap_ms'] = (out[phase]['p99_us'] - base99) / 1e3
         out[phase]['ratio_worst_gap_to_undisturbed'] = out[phase]['max_us'] / base
@@ -1524,6 +1565,9 @@ def main(argv=None) -> int:
     ap.add_argument('--baseline', default=None, metavar='REV',
                     help='general: also time the node step of git revision REV beside this '
                     "tree's, interleaved (e.g. --baseline HEAD~1)")
+    ap.add_argument('--blackout-phases', nargs='+', choices=BLACKOUT_PHASES,
+                    default=BLACKOUT_PHASES, help='the disturbed phases of --only blackout '
+                    '(default: all), each between the undisturbed none and none_again')
     ap.add_argument('--hot-path', nargs='+', choices=('python', 'compiled'),
                     default=['python', 'compiled'],
                     help='the controller\'s 1 kHz path(s) for realtime, lockstep and blackout '
@@ -1576,7 +1620,7 @@ def main(argv=None) -> int:
         progress('blackout: worst command gap during parameter sets, references, services')
         for hp in paths:
             key = 'blackout' if hp == 'python' else f'blackout_{hp}'
-            out[key] = bench_blackout(a.quick, domain + 7, hp)
+            out[key] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases)
     if 'intake' in want:
         progress('intake: raw reference decode beside rclpy deserialization')
         out['intake'] = bench_intake(a.quick)

@@ -57,6 +57,13 @@ def _run(mode: str, seconds: float) -> int:
     node = rclpy.create_node('bench_disturb')
     sent = 0
     end = time.monotonic() + seconds
+    said = []
+
+    def started():
+        # once, as the first disturbance goes out: the benchmark times from here
+        if not said:
+            said.append(True)
+            print(f'disturb {mode}: started', flush=True)
     if mode in ('params', 'params_1khz'):
         c = node.create_client(SetParametersAtomically,
                                '/ibnlf_controller/set_parameters_atomically')
@@ -67,6 +74,7 @@ def _run(mode: str, seconds: float) -> int:
             req = SetParametersAtomically.Request(parameters=[
                 _p('kw', [100.0 * k, 10.0 * k, 10.0 * k]), _p('kz', [5.0 * k] * 3)])
             sent += 1
+            started()
             if mode == 'params':
                 _call(node, c, req)
                 time.sleep(0.02)
@@ -92,9 +100,14 @@ def _run(mode: str, seconds: float) -> int:
         data = serialize_message(trajectory_to_msg(0, t, *ref.sample(t)))
         while pub.get_subscription_count() < 1:
             rclpy.spin_once(node, timeout_sec=0.05)
+        # built and matched: the benchmark starts timing now, and the first reference (the
+        # first transfer to this reader) goes out inside its timed phase, 1 s later
+        started()
+        time.sleep(1.0)
         while time.monotonic() < end:
             pub.publish(data)
             sent += 1
+            print(f'disturb {mode}: reference {sent} published at {time.time():.3f}', flush=True)
             rclpy.spin_once(node, timeout_sec=every)
     elif mode in ('services', 'services_tight'):
         pause = 0.02 if mode == 'services' else 0.0
@@ -106,6 +119,7 @@ def _run(mode: str, seconds: float) -> int:
             _call(node, r, Trigger.Request())
             _call(node, f, SetBool.Request(data=False))
             sent += 2
+            started()
             if pause:
                 time.sleep(pause)
     elif mode == 'save':
@@ -114,6 +128,7 @@ def _run(mode: str, seconds: float) -> int:
         while time.monotonic() < end:
             _call(node, c, Trigger.Request())
             sent += 1
+            started()
             time.sleep(0.02)
     else:
         print(f'disturb: unknown mode {mode!r}', file=sys.stderr)
