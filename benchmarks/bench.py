@@ -387,6 +387,41 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
     return out
 
 
+def _wait_log(p, text: str, count: int, procs, timeout: float = 60.0) -> None:
+    """Until p's log holds ``text`` ``count`` times."""
+    end = time.monotonic() + timeout
+    while p.log_path.read_text().count(text) < count:
+        if time.monotonic() > end or p.poll() is not None:
+            raise RuntimeError(f'{p.name}: {count} x {text!r} expected in its log within '
+                               f'{timeout:.0f} s, saw {p.log_path.read_text().count(text)}'
+                               f'{_dead(procs)}')
+        time.sleep(0.05)
+
+
+def bench_reference_rss_floor(domain: int, references: int = 4) -> dict:
+    """The floor of the blackout's controller RSS figure: a bare rclpy process with only the
+    controller's ~/reference subscription (benchmarks/reference_sink.py: raw, REFERENCE_QOS,
+    the bytes dropped) receives the same 100,000-point references from disturb.py; its
+    VmRSS before and after ``references`` of them. What it adds is the middleware's and
+    rclpy's share, which no code of the controller can give back."""
+    e = Env(domain)
+    try:
+        sink = e.start([sys.executable, str(ROOT / 'benchmarks' / 'reference_sink.py')],
+                       'reference-sink')
+        _wait_log(sink, 'ready', 1, [sink])
+        time.sleep(1.0)
+        before = _rss_mb(sink.pid)
+        d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), 'reference',
+                     '600'], 'disturb-reference')
+        _wait_log(sink, 'received', references, [sink, d], timeout=120.0)
+        time.sleep(0.5)
+        after = _rss_mb(sink.pid)
+        return {'references': references, 'sink_rss_mb': {'before': before, 'after': after,
+                                                          'added': after - before}}
+    finally:
+        e.stop_all()
+
+
 # -- the reference intake, and the floors of the realtime loop ------------------------------
 
 def _paper_reference_bytes(n: int, dt: float) -> bytes:
@@ -1621,6 +1656,9 @@ def main(argv=None) -> int:
         for hp in paths:
             key = 'blackout' if hp == 'python' else f'blackout_{hp}'
             out[key] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases)
+        if 'reference' in a.blackout_phases:
+            progress('blackout: the RSS floor of a 100,000-point reference (a bare sink)')
+            out['reference_rss_floor'] = bench_reference_rss_floor(domain + 7)
     if 'intake' in want:
         progress('intake: raw reference decode beside rclpy deserialization')
         out['intake'] = bench_intake(a.quick)
