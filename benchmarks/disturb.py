@@ -11,8 +11,11 @@
 - save: save_weights every 20 ms (each writes the weights file, in $ROS_HOME of the controller).
 
 References go out as the bytes rclpy serializes once (the same bytes on the wire as a typed
-publish, without rebuilding 100,000 message objects per send). Prints one line: how many it
-sent.
+publish, without rebuilding 100,000 message objects per send). Prints ``disturb MODE:
+started`` once when its disturbance begins (the benchmark times from that line: building a
+100,000-point message takes seconds; a reference mode then waits 1 s, so its first reference
+falls inside the timed phase), a line per reference sent with its Unix time, and at the end
+how many it sent.
 """
 
 import sys
