@@ -126,8 +126,17 @@ def run(tmp_path_factory):
             lambda: next((m for _, m in a.messages['/live/parameter_changes']
                           if json.loads(m)['changed'].get('kz') == NEW_KZ), None), 60.0,
             'the new kz in force'))
-        state['in_force_status'] = a.wait(lambda: [s for s in a.statuses if 'in force from'
-                                                   in s['message']], 30.0, 'status')
+        # the status that names this change's sample (not merely the first 'in force' one)
+        ts = state['change']['timestamp']
+        at = f"{(ts['sec'] * 1_000_000_000 + ts['nsec']) / 1e9:.6f}"
+        try:
+            state['in_force_status'] = a.wait(lambda: [
+                s for s in a.statuses if 'in force from' in s['message'] and at in
+                s['message']], 30.0, f'the status naming t = {at} s')
+        except (AssertionError, TimeoutError):        # the test says what came instead
+            state['in_force_status'] = []
+        state['statuses_seen'] = [s['message'] for s in a.statuses]
+        state['changes_seen'] = [m for _, m in a.messages['/live/parameter_changes']]
         code = proc.wait(600)
         state['code'] = code
         summary = (tmp / 'run' / 'logs' / 'plant.log').read_text().split('plant summary: ')
@@ -289,7 +298,9 @@ def test_an_accepted_set_comes_into_force_live_and_in_the_bag(run):
     t = change['timestamp']['sec'] * 1_000_000_000 + change['timestamp']['nsec']
     assert change['changed'] == {'kz': NEW_KZ}
     assert change['parameters']['kz'] == NEW_KZ
-    assert any(f'{t / 1e9:.6f}' in s['message'] for s in run['in_force_status'])
+    assert any(f'{t / 1e9:.6f}' in s['message'] for s in run['in_force_status']), (
+        f'no status names t = {t / 1e9:.6f} s; statuses: {run["statuses_seen"]}; '
+        f'parameter changes: {run["changes_seen"]}')
     # the bag holds the same set with the same stamp, and that stamp is a sample's
     bag = _bag(run['tmp'] / 'run')
     stamps = [stamp for stamp, kz in _in_effect(bag, 'kz') if kz == NEW_KZ]

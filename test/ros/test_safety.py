@@ -267,8 +267,17 @@ def test_row_plant_divergence_stops_with_the_time_and_state(ros, tmp_path):
 
 # -- fault injection in a running closed loop --------------------------------------------
 
-def _loop(ros, tmp_path, duration, plant=(), controller_wall=False):
-    procs = Procs(tmp_path, ros.domain)
+@pytest.fixture
+def procs(ros, tmp_path):
+    """The test's processes, ended in teardown whatever the test's outcome."""
+    p = Procs(tmp_path, ros.domain)
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+def _loop(ros, procs, tmp_path, duration, plant=(), controller_wall=False):
     bag = tmp_path / 'bag'
     procs.start('record', 'record', '-o', str(bag))
     spin_until(ros.executor, lambda: ros.node.count_subscribers('/parameter_events') >= 1, 30,
@@ -295,8 +304,8 @@ def _analyse(procs, bag, tmp_path):
     return run, int(np.count_nonzero(np.any(np.abs(run['x']) >= kc, axis=1)))
 
 
-def test_injected_faults_never_violate_the_constraint(ros, tmp_path):
-    procs, bag = _loop(ros, tmp_path, 3.0, plant=[
+def test_injected_faults_never_violate_the_constraint(ros, procs, tmp_path):
+    procs, bag = _loop(ros, procs, tmp_path, 3.0, plant=[
         'inject_drop_state_every:=7', 'inject_drop_command_every:=11',
         'noise_position_std:=0.0005', 'noise_velocity_std:=0.005', 'noise_seed:=3',
         'payload_step_time:=1.0', 'payload_step_mass:=0.5',
@@ -312,8 +321,7 @@ def test_injected_faults_never_violate_the_constraint(ros, tmp_path):
     assert run['t'][-1] > 2.9
 
 
-def test_delayed_states_in_wall_time_trip_the_stale_fault_and_recover(ros, tmp_path):
-    procs = Procs(tmp_path, ros.domain)
+def test_delayed_states_in_wall_time_trip_the_stale_fault_and_recover(ros, procs, tmp_path):
     procs.start('reference', 'reference', '--ros-args', '--params-file', PAPER)
     procs.start('controller', 'controller', '--ros-args', '--params-file', PAPER, '-p',
                 'state_timeout:=0.05')
@@ -337,8 +345,14 @@ def test_delayed_states_in_wall_time_trip_the_stale_fault_and_recover(ros, tmp_p
     assert 'stale state' in procs.log('controller')
 
 
-def test_controller_killed_and_restarted_mid_run(ros, tmp_path):
-    procs, bag = _loop(ros, tmp_path, 3.0, plant=['command_timeout:=0.5'])
+def test_controller_killed_and_restarted_mid_run(ros, procs, tmp_path):
+    """SIGKILL the controller mid-run: the lockstep plant integrates nothing meanwhile and
+    reports it; a new controller takes over and the run completes in the box, recorded to
+    its end. The plant is paused (SIGSTOP) while the new controller comes up and the
+    recorder discovers its publishers, so that its first samples are not lost to discovery
+    (a CI run recorded nothing after the kill: the compiled pair ran the last 2 s of sim
+    time before the recorder had matched the new publishers)."""
+    procs, bag = _loop(ros, procs, tmp_path, 3.0, plant=['command_timeout:=0.5'])
     from rosgraph_msgs.msg import Clock
     t = [0.0]
     ros.node.create_subscription(Clock, '/clock', lambda m: t.__setitem__(
@@ -351,8 +365,27 @@ def test_controller_killed_and_restarted_mid_run(ros, tmp_path):
     spin_until(ros.executor, lambda: 'no command answered' in procs.log('plant'), 30,
                'the plant to report the dead controller')
     assert t[0] - t_kill < 0.05                              # nothing integrated meanwhile
-    procs.start('controller2', 'controller', '--ros-args', '--params-file', PAPER, '-p',
-                'use_sim_time:=true', '-p', 'effort_limit:=[1000.0, 1000.0, 1000.0]')
+    plant = procs.procs['plant']
+    topics = ('/ibnlf_controller/controller_state', '/effort_controller/commands')
+
+    def gids(topic):      # the killed controller's endpoints may stay in the graph a while
+        return {bytes(i.endpoint_gid) for i in ros.node.get_publishers_info_by_topic(topic)}
+
+    old = {n: gids(n) for n in topics}
+    os.kill(plant.pid, signal.SIGSTOP)
+    try:
+        procs.start('controller2', 'controller', '--ros-args', '--params-file', PAPER, '-p',
+                    'use_sim_time:=true', '-p', 'effort_limit:=[1000.0, 1000.0, 1000.0]',
+                    '-p', 'lossless_outputs:=true')
+        spin_until(ros.executor, lambda: 'active: publishing efforts' in procs.log(
+            'controller2'), 60, 'the new controller active')
+        spin_until(ros.executor, lambda: all(gids(n) - old[n] for n in topics), 30,
+                   "the new controller's publishers in the graph")
+        end = time.monotonic() + 1.0                 # the recorder matches them too
+        while time.monotonic() < end:
+            ros.executor.spin_once(timeout_sec=0.05)
+    finally:
+        os.kill(plant.pid, signal.SIGCONT)
     assert procs.wait('plant', 300) == 0, procs.log('plant')
     time.sleep(0.5)
     procs.stop_all()
