@@ -323,7 +323,7 @@ BLACKOUT_PHASES = ('params', 'reference', 'services', 'save', 'params_1khz', 'se
 
 
 def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
-                   phases=BLACKOUT_PHASES) -> dict:
+                   phases=BLACKOUT_PHASES, observe: str | None = None) -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
     the same run) and while benchmarks/disturb.py sends parameter sets, 100k-point
@@ -337,6 +337,10 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
         ctl = e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                        '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0',
                        '-p', f'hot_path:={hot_path}'], 'controller')
+        if observe:                        # benchmarks/observer.py: who was late
+            e.start([sys.executable, str(ROOT / 'benchmarks' / 'observer.py'), observe],
+                    'observer')
+            time.sleep(2.0)
         with _test_node(domain) as (node, ex):
             for phase in ('none', *phases, 'none_again'):
                 rss0 = _rss_mb(ctl.pid)
@@ -1603,6 +1607,10 @@ def main(argv=None) -> int:
     ap.add_argument('--blackout-phases', nargs='+', choices=BLACKOUT_PHASES,
                     default=BLACKOUT_PHASES, help='the disturbed phases of --only blackout '
                     '(default: all), each between the undisturbed none and none_again')
+    ap.add_argument('--observe', metavar='PREFIX',
+                    help='--only blackout: run benchmarks/observer.py beside each controller '
+                    'and write PREFIX-<hot path>.json (arrival times of every state and '
+                    'command, to set beside max_at_unix)')
     ap.add_argument('--hot-path', nargs='+', choices=('python', 'compiled'),
                     default=['python', 'compiled'],
                     help='the controller\'s 1 kHz path(s) for realtime, lockstep and blackout '
@@ -1655,7 +1663,8 @@ def main(argv=None) -> int:
         progress('blackout: worst command gap during parameter sets, references, services')
         for hp in paths:
             key = 'blackout' if hp == 'python' else f'blackout_{hp}'
-            out[key] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases)
+            out[key] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases,
+                                      a.observe and f'{a.observe}-{hp}.json')
         if 'reference' in a.blackout_phases:
             progress('blackout: the RSS floor of a 100,000-point reference (a bare sink)')
             out['reference_rss_floor'] = bench_reference_rss_floor(domain + 7)
