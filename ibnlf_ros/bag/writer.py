@@ -189,9 +189,17 @@ class BagWriter:
         """Stop writing after an OSError: cut the file back to the last complete chunk."""
         err = self._os_error(exc)
         self.failed = err
+        # Not ``self._file.truncate``: a buffered file flushes its buffer first, that flush
+        # fails again (the disk is still full) and the cut never happens, so a chunk that
+        # mcap wrote since the last flush stayed in the file, uncounted. Cut the descriptor,
+        # then close the raw file so the buffered bytes past the cut are never written.
         try:
-            self._file.truncate(self._good_offset)
+            os.ftruncate(self._file.fileno(), self._good_offset)
         except (OSError, ValueError):
+            pass
+        try:
+            self._file.raw.close()
+        except (OSError, ValueError, AttributeError):
             pass
         return err
 
@@ -279,8 +287,8 @@ class BagWriter:
                 t.count = t.flushed
             self.count = self.flushed_count
         try:
-            self._file.close()
-        except OSError:
+            self._file.close()               # after a failure: already closed, a no-op
+        except (OSError, ValueError):
             pass
         try:
             write_metadata(self)

@@ -284,14 +284,15 @@ from ibnlf_ros.bag.writer import BagWriter, DiskFullError, TopicInfo
 from ibnlf_ros.bag.msgdefs import msgdef
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
-bag = BagWriter(Path(sys.argv[1])).open()
+bag = BagWriter(Path(sys.argv[1]), chunk_size=int(sys.argv[2])).open()
+every = int(sys.argv[3])
 bag.add_topic(TopicInfo('/a', 'std_msgs/msg/Float64MultiArray',
                         msgdef('std_msgs/msg/Float64MultiArray')))
 data = b'\x00\x01\x00\x00' + struct.pack('<III', 0, 0, 64) + bytes(512)
 try:
     for i in range(100_000):
         bag.write('/a', data, 1000 + i)
-        if i % 37 == 0:
+        if i % every == 0:
             bag.flush()
 except DiskFullError as exc:
     print(exc)
@@ -299,9 +300,15 @@ bag.close()
 '''
 
 
-def test_a_full_disk_leaves_true_counts_and_no_temporary_file(tmp_path):
+# (768 KiB, 37): every chunk is closed by a flush. (4 KiB, 101): mcap closes chunks of its own
+# between flushes, and the buffered file hands them to the kernel; the failure must cut those
+# off too (a buffered truncate flushed first, failed again and cut nothing: 336 in the file,
+# 304 counted).
+@pytest.mark.parametrize('chunk,every', [(768 * 1024, 37), (4096, 101)])
+def test_a_full_disk_leaves_true_counts_and_no_temporary_file(tmp_path, chunk, every):
     root = ROOT
-    r = subprocess.run([sys.executable, '-c', FULL, str(tmp_path / 'full')], cwd=root,
+    r = subprocess.run([sys.executable, '-c', FULL, str(tmp_path / 'full'), str(chunk),
+                        str(every)], cwd=root,
                        capture_output=True, text=True, timeout=120,
                        env=dict(os.environ, PYTHONPATH=str(root)))
     assert r.returncode == 0, r.stderr
