@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import bisect
-import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -92,8 +91,11 @@ class PointTrajectory:
         # per segment k: coefficients (n+1, 3) of x(s) = sum_j c_j s^j, s = (t - t_k) / h_k,
         # computed from the points when needed (``_segment_coef``), never kept: a 100,000-point
         # quintic's table is 14 MB, which the controller would hold as long as the trajectory
-        # is in force. Checked here once, for every segment, and dropped.
-        if t.size > 1:
+        # is in force. Built here once, for every segment: checked, its exact peak taken (the
+        # box check needs it, and a second build would hold the GIL as long again), dropped.
+        if t.size == 1:
+            self._peak = _readonly_peak(np.abs(x[0]))
+        else:
             h = np.diff(t)[:, None]
             self._h = np.ascontiguousarray(h[:, 0])
             coef = self._coef
@@ -103,6 +105,7 @@ class PointTrajectory:
                                       f'x duration or acceleration x duration^2 beyond the range '
                                       f'of a double; expected velocities, accelerations and '
                                       f'durations of a physical motion')
+            self._peak = self._peak_of(coef)
             del coef
             # the scalar sample reads single floats: memoryviews give Python floats without
             # a list of K float objects (a 100,000-point tolist holds the GIL for ms, and its
@@ -197,27 +200,28 @@ class PointTrajectory:
         basis = np.array([sp, dsp, ddsp]) @ c                    # (3, 3): x, h dx, h^2 ddx
         return basis[0], basis[1] / h, basis[2] / (h * h)
 
-    @functools.cached_property
+    @property
     def peak(self) -> np.ndarray:
-        """Exact per-axis max |x_d| over the whole trajectory (read-only (3,), computed once).
+        """Exact per-axis max |x_d| over the whole trajectory (read-only (3,)), computed at
+        construction from the coefficient table the overflow check builds (``_peak_of``)."""
+        return self._peak
 
-        The extrema of each segment's polynomial: its end points and the roots of its
-        derivative in [0, 1]; see ``polynomial_peaks``. Before the first point and after the
-        last, the trajectory holds a point, so nothing else can be larger.
+    def _peak_of(self, coef: np.ndarray, center=None) -> np.ndarray:
+        """The extrema of each segment's polynomial (``coef``: (K-1, n+1, 3), x - ``center``
+        when one is given): its end points and the roots of its derivative in [0, 1]; see
+        ``polynomial_peaks``. Before the first point and after the last, the trajectory holds a
+        point, so nothing else can be larger.
         """
-        if self.t.size == 1:
-            peak = np.abs(self.x[0])
-        else:
-            # (n+1, K*3): the powers first, then segment-major, axis-minor
-            polys = self._coef.transpose(1, 0, 2).reshape(self.degree + 1, -1)
-            at_points = np.abs(self.x).max(axis=0)
-            floor = np.tile(at_points, self.t.size - 1)          # the same axis, every segment
-            per = polynomial_peaks(polys, floor).reshape(-1, 3)
-            peak = np.maximum(per.max(axis=0), at_points)
-        # coefficients that overflow (huge velocities): no bound, so nothing can pass a check
-        peak = np.where(np.isnan(peak), np.inf, np.asarray(peak, dtype=float))
-        peak.setflags(write=False)
-        return peak
+        # (n+1, K*3): the powers first, then segment-major, axis-minor
+        polys = coef.transpose(1, 0, 2).reshape(self.degree + 1, -1)
+        x = self.x
+        if center is not None:
+            polys[0] -= np.tile(center, self.t.size - 1)         # coef is a temporary
+            x = x - center
+        at_points = np.abs(x).max(axis=0)
+        floor = np.tile(at_points, self.t.size - 1)              # the same axis, every segment
+        per = polynomial_peaks(polys, floor).reshape(-1, 3)
+        return _readonly_peak(np.maximum(per.max(axis=0), at_points))
 
     def peak_about(self, center) -> np.ndarray:
         """Per-axis max |x_d - c|, exact as ``peak``, cached per centre (the first call, in
@@ -227,12 +231,22 @@ class PointTrajectory:
             return self.peak
         cache = self.__dict__.setdefault('_peak_about', {})
         if key not in cache:
-            cache[key] = shifted(self, center).peak
+            # one more build of the table, shifted in place of a shifted copy of the points
+            c = np.array(key)
+            cache[key] = (_readonly_peak(np.abs(self.x[0] - c)) if self.t.size == 1 else
+                          self._peak_of(self._coef, c))
         return cache[key]
 
     def bounds(self, t0=None, t1=None) -> np.ndarray:
         """Per-axis max |x_d| over the whole trajectory: ``peak``, exact and cached."""
         return self.peak
+
+
+def _readonly_peak(peak) -> np.ndarray:
+    # NaN (no bound) counts as infinite, so nothing can pass a check with it
+    peak = np.where(np.isnan(peak), np.inf, np.asarray(peak, dtype=float))
+    peak.setflags(write=False)
+    return peak
 
 
 # Bernstein basis of degree n from the power basis: b = B_n @ c, B_n[i, j] = C(i, j) / C(n, j)
@@ -422,7 +436,10 @@ def shifted(ref, center):
 def check_inside(ref, kc, t0: float = 0.0, t1: float = 0.0, center=None) -> None:
     """Raise ReferenceError_ unless |x_d,i - c_i| < kc_i everywhere (the iBLF needs it)."""
     centred = center is not None and np.any(np.asarray(center) != 0.0)
-    peak = (shifted(ref, center) if centred else ref).bounds(t0, t1)
+    if centred and isinstance(ref, PointTrajectory):
+        peak = ref.peak_about(center)          # cached; no shifted copy to build
+    else:
+        peak = (shifted(ref, center) if centred else ref).bounds(t0, t1)
     kc = np.asarray(kc, dtype=float)
     outside = ~(peak < kc)                     # NaN counts as outside
     if np.any(outside):

@@ -16,6 +16,7 @@ from ibnlf_ros.core.reference import (
     Waypoints,
     check_inside,
     polynomial_peaks,
+    shifted,
 )
 
 # mpmath has no rosdep key of its own (python3-sympy brings it; pip install mpmath)
@@ -220,7 +221,8 @@ def test_a_trajectory_in_force_holds_its_points_and_no_coefficient_table():
     n = 100_000
     tr = _trajectory(rng, n, 5)
     held = sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray))
-    assert held <= 11 * 8 * n, f'{held / 1e6:.1f} MB held, expected at most {11 * 8 * n / 1e6}'
+    limit = 11 * 8 * n + 3 * 8                       # and the peak, 3 doubles
+    assert held <= limit, f'{held / 1e6:.1f} MB held, expected at most {limit / 1e6}'
     ts = rng.uniform(tr.t[0], tr.t[-1], 200)
     coef = tr._coef                                  # the table, built for this check only
     for t in ts:
@@ -229,6 +231,45 @@ def test_a_trajectory_in_force_holds_its_points_and_no_coefficient_table():
         want = sum(coef[k, j] * s ** j for j in range(6))
         x, _, _ = tr.sample(float(t))
         assert np.allclose(x, want, rtol=1e-12, atol=1e-12)
+
+
+def test_the_intake_builds_the_coefficient_table_once(monkeypatch):
+    """Construction, its overflow check, the exact peak and the box check together build the
+    whole-trajectory table once: each build of a 100,000-point quintic's table holds the GIL
+    for 50-100 ms on the python 1 kHz path (a second one, for the peak, doubled the stall)."""
+    from ibnlf_ros.core import reference as R
+    builds = []
+    real = R.PointTrajectory._segment_coef
+
+    def counting(self, k):
+        if np.ndim(k):
+            builds.append(np.size(k))
+        return real(self, k)
+
+    monkeypatch.setattr(R.PointTrajectory, '_segment_coef', counting)
+    tr = _trajectory(np.random.default_rng(3), 2_000, 5)
+    R.check_inside(tr, np.full(3, 1e9))
+    assert tr.peak is tr.peak and builds == [1_999]
+    # a centred box: one more build, once (the controller's own box check, then its sample)
+    R.check_inside(tr, np.full(3, 1e9), center=[0.01, 0.0, -0.2])
+    tr.peak_about([0.01, 0.0, -0.2])
+    assert builds == [1_999, 1_999]
+
+
+@pytest.mark.parametrize('n', [1, 2, 3, 40])
+@pytest.mark.parametrize('degree', [1, 3, 5])
+def test_the_peak_about_a_centre_is_the_peak_of_the_shifted_points(n, degree):
+    """peak_about(c) shifts the table's constant terms; the reference is a trajectory built
+    from the shifted points (``shifted``), and both bound a dense sampling from above."""
+    rng = np.random.default_rng(n * 10 + degree)
+    tr = _trajectory(rng, n, degree)
+    for c in ([0.3, -0.2, 0.05], [5.0, 0.0, -5.0]):
+        got = tr.peak_about(c)
+        want = shifted(tr, c).peak
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+        ts = np.linspace(tr.t[0] - 1, tr.t[-1] + 1, 20_001)
+        dense = np.abs(tr.sample(ts)[0] - np.asarray(c)).max(axis=0)
+        assert np.all(dense <= got * (1 + 1e-12) + 1e-15)
 
 
 @pytest.mark.parametrize('degree', [1, 3, 5])
