@@ -24,13 +24,16 @@ Decisions:
 
 from __future__ import annotations
 
+import re
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .controller import DAMPING, SINGULAR_SIGMA
 
-__all__ = ['OK', 'WARN', 'ERROR', 'Event', 'SupervisorSettings', 'Supervisor', 'FAULT_ACTIONS']
+__all__ = ['OK', 'WARN', 'ERROR', 'Event', 'SupervisorSettings', 'Supervisor', 'FAULT_ACTIONS',
+           'LogThrottle']
 
 OK, WARN, ERROR = 0, 1, 2            # the levels of diagnostic_msgs/DiagnosticStatus
 FAULT_ACTIONS = ('zero_effort', 'hold_last')
@@ -41,6 +44,49 @@ class Event:
     level: int
     message: str
     urgent: bool = False             # publish diagnostics now, not at the next period
+
+
+_NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?')
+
+
+class LogThrottle:
+    """At most one log line per ``period`` seconds for each kind of message.
+
+    rclpy's ``throttle_duration_sec`` keys on the call site, and the node logs every WARN
+    from one: a refusal that followed another, different WARN within 1 s never reached the
+    log. Here the kind is the text with its numbers replaced, so a fault that repeats at
+    1 kHz with a new stamp in each message is still one line per period, while a different
+    message is logged at once. The next line of a kind says how many were held back.
+    ``now`` is a steady clock reading in seconds (no clock here). At most ``kinds`` kinds
+    are remembered; past that, those outside their period are forgotten first.
+    """
+
+    def __init__(self, period: float = 1.0, kinds: int = 256) -> None:
+        self.period, self.kinds = float(period), int(kinds)
+        self._last: dict[str, list] = {}            # kind -> [time logged, held back since]
+        self._lock = threading.Lock()               # the node reports from several threads
+
+    def admit(self, message: str, now: float) -> str | None:
+        """The line to log now (``message``, with the count held back since the last line
+        of its kind), or None to hold it back."""
+        kind = _NUMBER.sub('#', message)
+        with self._lock:
+            return self._admit(kind, message, now)
+
+    def _admit(self, kind: str, message: str, now: float) -> str | None:
+        entry = self._last.get(kind)
+        if entry is not None and now - entry[0] < self.period:
+            entry[1] += 1
+            return None
+        held = entry[1] if entry is not None else 0
+        if entry is None and len(self._last) >= self.kinds:
+            self._last = {k: e for k, e in self._last.items() if now - e[0] < self.period}
+            while len(self._last) >= self.kinds:
+                self._last.pop(next(iter(self._last)))
+        self._last[kind] = [now, 0]
+        if held:
+            return f'{message} ({held} more like it held back since the last such line)'
+        return message
 
 
 @dataclass(frozen=True)

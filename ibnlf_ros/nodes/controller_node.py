@@ -45,7 +45,7 @@ from ..core.baselines import make_law
 from ..core.controller import IblfController
 from ..core.errors import ReferenceError_
 from ..core.reference import PointTrajectory, ReferenceManager, point_to_point
-from ..core.supervisor import ERROR, OK, WARN, Event, Supervisor, SupervisorSettings
+from ..core.supervisor import ERROR, OK, WARN, Event, LogThrottle, Supervisor, SupervisorSettings
 from ..core.weights import load_into, read_weights, snapshot, write_weights
 from ..params.controller import (
     CONTROLLER_NODE,
@@ -176,6 +176,7 @@ class ControllerNode(LifecycleNode):
         self.ignored_states = 0                  # received while not active
         self._window = (OK, 'running')
         self._last_diag = 0.0
+        self._log_throttle = LogThrottle(1.0)
 
         qos = LOSSLESS_QOS if values['lossless_outputs'] else HIGH_RATE_DEPTH
         # hot_path: compiled runs /joint_states -> step -> command in a C thread (compiled.py)
@@ -788,10 +789,14 @@ class ControllerNode(LifecycleNode):
         level, message = event.level, event.message
         if level >= self._window[0] or self._window[1] == 'running':
             self._window = (level, message)
-        if level == ERROR:
-            self.get_logger().error(message, throttle_duration_sec=1.0)
-        elif level == WARN:
-            self.get_logger().warning(message, throttle_duration_sec=1.0)
+        if level in (ERROR, WARN):
+            # one line per kind of message and second (rclpy's throttle keys on this call
+            # site, so it hid every other WARN of that second)
+            line = self._log_throttle.admit(message, time.monotonic())
+            if line is not None and level == ERROR:
+                self.get_logger().error(line)
+            elif line is not None:
+                self.get_logger().warning(line)
         if event.urgent and time.monotonic() - self._last_diag > 0.1:
             self._publish_diagnostics(reset=False)
 

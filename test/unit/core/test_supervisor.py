@@ -9,6 +9,7 @@ from ibnlf_ros.core.supervisor import (
     ERROR,
     OK,
     WARN,
+    LogThrottle,
     Supervisor,
     SupervisorSettings,
 )
@@ -142,3 +143,37 @@ def test_a_target_is_refused_outside_the_box_near_a_face_or_not_finite_with_the_
     near = Supervisor.check_target([0.5, 0.195, 0.4], c, kc, 0.01)
     assert 'closer than target_margin 0.01 m on axis 2' in near
     assert 'finite' in Supervisor.check_target([0.5, float('nan'), 0.4], c, kc, 0.01)
+
+
+def test_the_log_throttle_holds_back_repeats_but_never_a_different_message():
+    """One log line per kind of message and period: a different WARN within the period is
+    logged at once (rclpy's call-site throttle hid it), a repeat with new numbers is not,
+    and the next line of that kind says how many were held back."""
+    th = LogThrottle(1.0)
+    first = 'fault stamp=1000000: joint_states has NaN position [1.0, nan, 0.5]'
+    assert th.admit(first, 10.0) == first
+    assert th.admit('fault stamp=1001000: joint_states has NaN position [2.5e-3, nan, 0]',
+                    10.001) is None
+    refusal = "reference refused, previous one kept: frame_id 'map' is not base_frame 'world'"
+    assert th.admit(refusal, 10.002) == refusal
+    assert th.admit(refusal, 10.5) is None
+    for k in range(3, 10):
+        assert th.admit(f'fault stamp={k}: joint_states has NaN position [{k}, nan, 0]',
+                        10.0 + k / 100) is None
+    late = th.admit('fault stamp=9: joint_states has NaN position [1, nan, 0]', 11.0)
+    assert late.startswith('fault stamp=9: ') and '(8 more like it held back' in late
+    assert th.admit(refusal, 11.002).endswith('(1 more like it held back since the last '
+                                              'such line)')
+    # and the count starts again after each line
+    assert th.admit(refusal, 12.01) == refusal
+
+
+def test_the_log_throttle_forgets_old_kinds_first_and_stays_bounded():
+    th = LogThrottle(1.0, kinds=4)
+    for i, word in enumerate('abcd'):
+        assert th.admit(f'{word} refused', 0.0 + i * 0.1) == f'{word} refused'
+    assert th.admit('e refused', 1.05) == 'e refused'      # a, at 0.0, is outside its period
+    assert th.admit('b refused', 1.05) is None              # b (0.1) is still inside: kept
+    for i in range(100):
+        th.admit(f'text {"xyz"[i % 3]}{i % 7} refused', 2.0)
+    assert len(th._last) <= 4
