@@ -579,7 +579,9 @@ class ControllerNode(LifecycleNode):
             peak = np.asarray(traj.peak_about(self._center), dtype=float)
         except (MessageError, ValueError) as exc:
             self.sup.refuse_reference()
-            self._report(Event(WARN, f'reference refused, previous one kept: {exc}', True))
+            # the decoder's texts begin "reference refused: "; said once here
+            why = str(exc).removeprefix('reference refused: ')
+            self._report(Event(WARN, f'reference refused, previous one kept: {why}', True))
             return
         with self._handoff:
             reason = self.sup.check_reference(peak, self._kc_in_force())

@@ -313,6 +313,27 @@ def test_raw_intake_takes_a_long_reference_and_refuses_malformed_bytes(rig):
         assert np.array_equal(rig.state(), held)
 
 
+def test_two_different_refusals_back_to_back_both_reach_the_log(rig):
+    """Every WARN goes through one call site; rclpy's throttle keys on the call site, so it
+    logged the first refusal of a second and dropped the next, whatever it said. Now one
+    line per kind of message: bytes that are no trajectory, then a reference outside the
+    box, sent back to back, are both in the log."""
+    from rclpy.serialization import serialize_message
+    rig.send_reference()
+    rig.state()
+    t = np.arange(3) * 0.5
+    x = np.tile([0.2, 0.6, 0.8], (3, 1))
+    good = serialize_message(trajectory_to_msg(0, t, x, 0 * x, 0 * x))
+    far = np.array([[0.2, 0.6, 50.0]])
+    outside = trajectory_to_msg(0, np.array([0.0]), far, 0 * far, 0 * far)
+    rig.ref_pub.publish(good[:len(good) // 2])
+    rig.ref_pub.publish(outside)
+    want = ('reference refused, previous one kept: malformed CDR at byte',
+            'reference refused, previous one kept: reference leaves the constraint set')
+    spin_until(rig.ros.executor, lambda: all(w in rig.procs.log('controller') for w in want),
+               30, f'both refusals in the log: {want}')
+
+
 @pytest.fixture
 def procs(ros, tmp_path):
     p = Procs(tmp_path, ros.domain)
