@@ -323,20 +323,33 @@ BLACKOUT_PHASES = ('params', 'reference', 'services', 'save', 'params_1khz', 'se
 
 
 def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
-                   phases=BLACKOUT_PHASES, observe: str | None = None) -> dict:
+                   phases=BLACKOUT_PHASES, observe: str | None = None,
+                   priority: int = 0, transport_floor: bool = False) -> dict:
     """The worst gap between commands while a user reconfigures the controller: round trips
     JointState -> command, back to back, with nothing else going on (the baseline, taken in
     the same run) and while benchmarks/disturb.py sends parameter sets, 100k-point
     references, service calls or ~/save_weights calls (each writes the weights file).
     Target: each worst gap within 5 ms of the baseline's. ``hot_path``: the controller's
-    1 kHz path (python or compiled)."""
+    1 kHz path (python or compiled); ``priority``: its ``realtime_priority`` (0: off).
+    ``transport_floor``: the controller's ~/reference is remapped away and a bare sink
+    (benchmarks/reference_sink.py) takes the references instead, so the loop loses only what
+    moving 18 MB through this machine's loopback costs it (the floor of the ``reference``
+    phase: no code of the controller runs for them)."""
     e = Env(domain)
     n = 1500 if quick else 4000
-    out: dict = {'hot_path': hot_path}
+    out: dict = {'hot_path': hot_path, 'realtime_priority': priority,
+                 'transport_floor': transport_floor}
     try:
+        away = ['-r', '/ibnlf_controller/reference:=/ibnlf_bench/not_the_reference'] \
+            if transport_floor else []
         ctl = e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                        '-p', 'state_decimation:=1', '-p', 'state_timeout:=10.0',
-                       '-p', f'hot_path:={hot_path}'], 'controller')
+                       '-p', f'hot_path:={hot_path}', '-p', f'realtime_priority:={priority}',
+                       *away], 'controller')
+        if transport_floor:
+            sink = e.start([sys.executable, str(ROOT / 'benchmarks' / 'reference_sink.py'),
+                            'bench_reference_sink'], 'reference-sink')
+            _wait_log(sink, 'ready', 1, [ctl, sink])
         if observe:                        # benchmarks/observer.py: who was late
             e.start([sys.executable, str(ROOT / 'benchmarks' / 'observer.py'), observe],
                     'observer')
@@ -376,6 +389,9 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
                     st['controller_rss_mb'] = {'before': rss0, 'after': _rss_mb(ctl.pid)}
                     st['controller_rss_mb']['added'] = st['controller_rss_mb']['after'] - rss0
                 out[phase] = st
+        if priority:                   # the controller's own line: SCHED_FIFO was granted
+            out['fifo_confirmed'] = (f'realtime_priority {priority}: SCHED_FIFO {priority} '
+                                     f'for ' in ctl.log_path.read_text())
     finally:
         e.stop_all()
     # the baseline is taken before and after the disturbed phases; the worse one counts
@@ -1623,6 +1639,7 @@ def main(argv=None) -> int:
                     'realtime_compiled_plant_compiled runs both in C); default both')
     ap.add_argument('--realtime-priority', type=int, default=0, metavar='N',
                     help='realtime: also run both loops compiled with realtime_priority N '
+                    '(blackout: also the compiled controller, key blackout_compiled_fifoN) '
                     '(SCHED_FIFO; needs root, CAP_SYS_NICE or an rtprio limit), twice, '
                     'interleaved with two more runs at normal priority (keys _fifoN_runK, '
                     '_runK); default 0: not')
@@ -1665,6 +1682,19 @@ def main(argv=None) -> int:
             key = 'blackout' if hp == 'python' else f'blackout_{hp}'
             out[key] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases,
                                       a.observe and f'{a.observe}-{hp}.json')
+            if a.realtime_priority and hp == 'compiled':
+                # the C thread on SCHED_FIFO, as ros2_control runs its update loop, right
+                # after the same path at normal priority (each run has its own baseline)
+                fifo = f'{key}_fifo{a.realtime_priority}'
+                out[fifo] = bench_blackout(a.quick, domain + 7, hp, a.blackout_phases,
+                                           a.observe and f'{a.observe}-{hp}-fifo.json',
+                                           a.realtime_priority)
+        if 'reference' in a.blackout_phases and 'compiled' in paths:
+            progress('blackout: the transport floor of the reference phase (a bare sink takes '
+                     'the references)')
+            out['blackout_compiled_transport_floor'] = bench_blackout(
+                a.quick, domain + 7, 'compiled', ('reference',),
+                a.observe and f'{a.observe}-floor.json', transport_floor=True)
         if 'reference' in a.blackout_phases:
             progress('blackout: the RSS floor of a 100,000-point reference (a bare sink)')
             out['reference_rss_floor'] = bench_reference_rss_floor(domain + 7)

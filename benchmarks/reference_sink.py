@@ -2,10 +2,14 @@
 nothing else, the bytes dropped at once. The floor of the controller's RSS after a
 100,000-point reference (bench.py's ``reference_rss_floor``): what the middleware and rclpy
 keep of an 18 MB sample, with no decode and no trajectory held. The process pins glibc's
-mmap threshold as the controller does (``tune_process``), so the two are compared alike."""
+mmap threshold as the controller does (``tune_process``), so the two are compared alike.
+``reference_sink.py NAME``: the node is NAME (default ``ibnlf_controller``), still on the
+controller's topic; bench.py's ``blackout_compiled_transport_floor`` runs it beside a
+controller that does not subscribe there, so what the loop loses is the transport's alone."""
 
 import ctypes
 import ctypes.util
+import sys
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -20,15 +24,15 @@ def main() -> None:
     libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
     libc.mallopt(_M_MMAP_THRESHOLD, 128 * 1024)
     rclpy.init()
-    node = rclpy.create_node('ibnlf_controller')      # the controller's topic, ~/reference
+    node = rclpy.create_node(sys.argv[1] if len(sys.argv) > 1 else 'ibnlf_controller')
     got = [0]
 
     def taken(data: bytes) -> None:
         got[0] += 1
         print(f'reference_sink: {got[0]} received, {len(data)} bytes', flush=True)
 
-    node.create_subscription(MultiDOFJointTrajectory, '~/reference', taken, REFERENCE_QOS,
-                             raw=True)
+    node.create_subscription(MultiDOFJointTrajectory, '/ibnlf_controller/reference', taken,
+                             REFERENCE_QOS, raw=True)
     print('reference_sink: ready', flush=True)
     try:
         rclpy.spin(node)

@@ -33,6 +33,7 @@
 
 #include <rcl/rcl.h>
 #include <rcl/error_handling.h>
+#include <rcl/network_flow_endpoints.h>
 #include <rosidl_runtime_c/string_functions.h>
 #include <rosidl_runtime_c/primitives_sequence_functions.h>
 #include <sensor_msgs/msg/joint_state.h>
@@ -858,6 +859,11 @@ Rt *ibnlf_rt_create(void *node, void *context, const char *const *names, i64 njo
     rt->sub = rcl_get_zero_initialized_subscription();
     rcl_subscription_options_t so = rcl_subscription_get_default_options();
     so.qos = rmw_qos_profile_default;          /* rclpy's depth 10: KEEP_LAST 10, reliable */
+    /* a network flow of its own (Fast DDS: its own port and receive thread): on the node's
+     * shared one, a state waited behind the fragments of an 18 MB reference, 6-13 ms
+     * (performance.md, the reference phase); a middleware without it ignores the request */
+    so.rmw_subscription_options.require_unique_network_flow_endpoints =
+        RMW_UNIQUE_NETWORK_FLOW_ENDPOINTS_OPTIONALLY_REQUIRED;
     if (rcl_subscription_init(&rt->sub, rt->node,
                               ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, JointState),
                               "/joint_states", &so) != RCL_RET_OK) {
@@ -996,6 +1002,30 @@ int ibnlf_rt_last_x(Rt *rt, double *out)
         if (atomic_load_explicit(&rt->x_seq, memory_order_relaxed) == s1)
             return s1 != 0;
     }
+}
+
+/* The transport ports of a subscription's network flow endpoints, up to max into ports;
+ * how many there are, or -1. ``sub``: the state subscription (ibnlf_rt_state_sub) or any
+ * other of the process, e.g. rclpy's (its handle's pointer): test_rt_flow checks that the
+ * state's flow is its own. */
+const rcl_subscription_t *ibnlf_rt_state_sub(Rt *rt)
+{
+    return &rt->sub;
+}
+
+int ibnlf_rt_sub_ports(const rcl_subscription_t *sub, int *ports, int max)
+{
+    rcutils_allocator_t alloc = rcutils_get_default_allocator();
+    rcl_network_flow_endpoint_array_t flows = rcl_get_zero_initialized_network_flow_endpoint_array();
+    if (rcl_subscription_get_network_flow_endpoints(sub, &alloc, &flows) != RCL_RET_OK) {
+        rcl_reset_error();
+        return -1;
+    }
+    int n = (int)flows.size;
+    for (int i = 0; i < n && i < max; i++)
+        ports[i] = flows.network_flow_endpoint[i].transport_port;
+    (void)rcl_network_flow_endpoint_array_fini(&flows);
+    return n;
 }
 
 /* C -> Python: up to max records into out; how many */

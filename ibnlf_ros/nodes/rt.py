@@ -132,6 +132,8 @@ def _declare(lib) -> None:
             ('ibnlf_rt_wake', None, [_P]),
             ('ibnlf_rt_set_model', _I64, [_P, ctypes.POINTER(RtModel)]),
             ('ibnlf_rt_add_reference', ctypes.c_int, [_P, ctypes.POINTER(RtTraj)]),
+            ('ibnlf_rt_state_sub', _P, [_P]),
+            ('ibnlf_rt_sub_ports', ctypes.c_int, [_P, _P, ctypes.c_int]),
             ('ibnlf_rt_request', ctypes.c_int, [_P, ctypes.c_uint, _D]),
             ('ibnlf_rt_drain', _I64, [_P, _P, _I64]),
             ('ibnlf_rt_last_x', ctypes.c_int, [_P, _P]),
@@ -248,6 +250,17 @@ class HotPath:
             return False
         self._next_id += 1
         return True
+
+    def state_flow_ports(self, other=None) -> list[int]:
+        """The transport ports of the /joint_states subscription's network flow endpoints
+        (or, with ``other``, of that rclpy subscription): the state asks for a flow of its own,
+        so that no other topic's fragments (an 18 MB reference) queue before it."""
+        sub = self.lib.ibnlf_rt_state_sub(self.h) if other is None else other.handle.pointer
+        ports = (ctypes.c_int * 16)()
+        n = self.lib.ibnlf_rt_sub_ports(sub, ports, 16)
+        if n < 0:
+            raise HotPathUnavailable('rcl_subscription_get_network_flow_endpoints failed')
+        return list(ports[:min(n, 16)])
 
     def pending_references(self) -> int:
         return len(self._trajs)
