@@ -356,7 +356,7 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
             time.sleep(2.0)
         with _test_node(domain) as (node, ex):
             for phase in ('none', *phases, 'none_again'):
-                rss0 = _rss_mb(ctl.pid)
+                rss0, maps0 = _rss_mb(ctl.pid), _mappings_kb(ctl.pid)
                 d = None
                 if phase not in ('none', 'none_again'):
                     d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), phase,
@@ -388,6 +388,7 @@ def bench_blackout(quick: bool, domain: int, hot_path: str = 'python',
                     time.sleep(0.5)
                     st['controller_rss_mb'] = {'before': rss0, 'after': _rss_mb(ctl.pid)}
                     st['controller_rss_mb']['added'] = st['controller_rss_mb']['after'] - rss0
+                    st['controller_rss_growth'] = _rss_growth(maps0, _mappings_kb(ctl.pid))
                 out[phase] = st
         if priority:                   # the controller's own line: SCHED_FIFO was granted
             out['fifo_confirmed'] = (f'realtime_priority {priority}: SCHED_FIFO {priority} '
@@ -430,14 +431,15 @@ def bench_reference_rss_floor(domain: int, references: int = 4) -> dict:
                        'reference-sink')
         _wait_log(sink, 'ready', 1, [sink])
         time.sleep(1.0)
-        before = _rss_mb(sink.pid)
+        before, maps0 = _rss_mb(sink.pid), _mappings_kb(sink.pid)
         d = e.start([sys.executable, str(ROOT / 'benchmarks' / 'disturb.py'), 'reference',
                      '600'], 'disturb-reference')
         _wait_log(sink, 'received', references, [sink, d], timeout=120.0)
         time.sleep(0.5)
         after = _rss_mb(sink.pid)
-        return {'references': references, 'sink_rss_mb': {'before': before, 'after': after,
-                                                          'added': after - before}}
+        return {'references': references,
+                'sink_rss_growth': _rss_growth(maps0, _mappings_kb(sink.pid)),
+                'sink_rss_mb': {'before': before, 'after': after, 'added': after - before}}
     finally:
         e.stop_all()
 
@@ -619,6 +621,29 @@ def _rss_mb(pid: int) -> float:
         if line.startswith('VmRSS:'):
             return int(line.split()[1]) / 1024.0
     return float('nan')
+
+
+def _mappings_kb(pid: int) -> dict:
+    """Rss [kB] of each mapping of ``pid`` (/proc/PID/smaps), keyed by (start, path)."""
+    out, key = {}, None
+    for line in Path(f'/proc/{pid}/smaps').read_text().splitlines():
+        head = line.split()
+        if '-' in head[0] and not head[0].endswith(':'):
+            start, end = (int(v, 16) for v in head[0].split('-'))
+            key = (head[0].split('-')[0], head[5] if len(head) > 5 else '[anon]',
+                   (end - start) // 1024)
+        elif head[0] == 'Rss:' and key is not None:
+            out[key] = int(head[1])
+    return out
+
+
+def _rss_growth(before: dict, after: dict, top: int = 8) -> list:
+    """The mappings whose Rss grew most between two ``_mappings_kb``: where an RSS
+    figure's megabytes went (a new 18 MB mapping, the heap, a thread's arena)."""
+    grown = [(kb - before.get(k, 0), k) for k, kb in after.items()]
+    grown.sort(reverse=True)
+    return [{'start': k[0], 'path': k[1], 'size_kb': k[2], 'rss_added_kb': d,
+             'new': k not in before} for d, k in grown[:top] if d > 0]
 
 
 def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1,

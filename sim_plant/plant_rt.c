@@ -673,6 +673,9 @@ Plant *ibnlf_plant_create(void *node, void *context, const PlantSpec *spec,
         snprintf(error, error_size, "out of memory");
         return NULL;
     }
+    /* every page faulted in now, not on first touch in the 1 kHz thread (as hotpath_rt.c) */
+    for (size_t o = 0; o < sizeof *p; o += 4096)
+        ((volatile char *)p)[o] = 0;
     p->node = node;
     p->context = context;
     p->spec = *spec;
