@@ -17,6 +17,7 @@ import platform
 import signal
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import time
 from pathlib import Path
@@ -597,6 +598,49 @@ def _rclpy_floor(seconds: float, domain: int) -> dict:
     return json.loads(log.split('floor summary: ')[-1].splitlines()[0])
 
 
+def _build_rcl_floor(tmp: Path) -> Path:
+    """benchmarks/floor_rcl.c built with cc against the compiled hot paths' rcl."""
+    from ibnlf_ros.nodes import rt_build
+    prefix = rt_build.ros_prefix()
+    inc = sorted(str(d) for d in (prefix / 'include').iterdir() if d.is_dir())
+    lib = str(prefix / 'lib')
+    exe = tmp / 'floor_rcl'
+    # the PyPI wheels' librcl needs their rosidl_generator_py libraries, which need
+    # libpython's symbols: linked, never initialised (no interpreter runs in the program)
+    pylib = sysconfig.get_config_var('LIBDIR')
+    py = [f'-L{pylib}', f'-Wl,-rpath,{pylib}', '-Wl,--no-as-needed',
+          f'-lpython{sysconfig.get_config_var("LDVERSION")}', '-Wl,--as-needed'] \
+        if pylib else []
+    subprocess.run([rt_build.compiler(), '-O2', '-pthread', '-Wno-unused-result',
+                    *[f'-I{d}' for d in inc], '-o', str(exe),
+                    str(ROOT / 'benchmarks' / 'floor_rcl.c'), f'-L{lib}', f'-Wl,-rpath,{lib}',
+                    '-Wl,--disable-new-dtags', *[x for x in rt_build.LIBS if x != '-lm'], *py,
+                    '-lm'], check=True)
+    return exe
+
+
+def _rcl_floor(seconds: float, domain: int, priority: int = 0) -> dict:
+    """The plant-and-echo topology with both ends in C on rcl and no interpreter at all
+    (benchmarks/floor_rcl.c): the floor of realtime_compiled_plant_compiled. ``priority``:
+    both processes under ``chrt -f priority`` (SCHED_FIFO; 0: normal priority)."""
+    e = Env(domain)
+    try:
+        exe = _build_rcl_floor(e.tmp)
+        chrt = ['chrt', '-f', str(priority)] if priority else []
+        echo = e.start([*chrt, str(exe), 'echo'], 'floor-rcl-echo')
+        _wait_log(echo, 'ready', 1, [echo])
+        plant = e.start([*chrt, str(exe), 'plant', str(seconds)], 'floor-rcl-plant')
+        plant.wait(120 + 2 * seconds)
+    finally:
+        e.stop_all()
+    log = (e.tmp / 'floor-rcl-plant.log').read_text()
+    if 'floor summary: ' not in log:
+        raise RuntimeError(f'floor_rcl plant printed no summary: {log[-2000:]}')
+    out = json.loads(log.split('floor summary: ')[-1].splitlines()[0])
+    out['realtime_priority'] = priority
+    return out
+
+
 def bench_floors(quick: bool, domain: int) -> dict:
     """The realtime benchmark beside its floors, in the same run: the package's realtime
     1 kHz closed loop (bench_realtime), a bare rclpy plant-and-echo, and a C 1 kHz loop."""
@@ -605,12 +649,18 @@ def bench_floors(quick: bool, domain: int) -> dict:
     c = _c_loop_floor(dur)
     progress('floors: bare rclpy plant and echo')
     bare = _rclpy_floor(dur, domain)
+    progress('floors: plant and echo in C on rcl, no interpreter')
+    rcl_c = _rcl_floor(dur, domain + 3)
     progress('floors: the package, realtime')
     pkg = bench_realtime(quick, domain + 1)
     progress('floors: the package, realtime, controller and plant compiled')
     pkg_c = bench_realtime(quick, domain + 2, 1, 'compiled', 'compiled')
     return {'duration_s': dur, 'c_clock_nanosleep_loop': c, 'bare_rclpy_plant_and_echo': bare,
+            'c_rcl_plant_and_echo': rcl_c,
             'package_realtime': pkg, 'package_realtime_compiled': pkg_c,
+            'ratio_package_compiled_to_c_rcl_late': (pkg_c['late_or_missing_percent'] /
+                                                     max(rcl_c['late_or_missing_percent'],
+                                                         1e-9)),
             'ratio_package_to_bare_rclpy_late': (pkg['late_or_missing_percent'] /
                                                  max(bare['late_or_missing_percent'], 1e-9)),
             'target_percent': 1.0}
@@ -1754,6 +1804,12 @@ def main(argv=None) -> int:
                     a.quick, domain + 2, 1, 'compiled', 'compiled', a.realtime_priority)
                 out[f'realtime_compiled_plant_compiled_run{rep + 1}'] = bench_realtime(
                     a.quick, domain + 2, 1, 'compiled', 'compiled')
+            # their floor, interleaved the same way: both ends in C, no interpreter
+            dur = 3.0 if a.quick else 10.0
+            for rep in (1, 2):
+                out[f'realtime_floor_c_rcl_run{rep}'] = _rcl_floor(dur, domain + 3)
+                out[f'realtime_floor_c_rcl_fifo{a.realtime_priority}_run{rep}'] = _rcl_floor(
+                    dur, domain + 3, a.realtime_priority)
     if 'node_step' in want:
         progress('the node step: compiled (C) beside numpy')
         out['node_step'] = bench_node_step(a.quick)
