@@ -610,7 +610,7 @@ def _build_rcl_floor(tmp: Path) -> Path:
     pylib = sysconfig.get_config_var('LIBDIR')
     py = [f'-L{pylib}', f'-Wl,-rpath,{pylib}', '-Wl,--no-as-needed',
           f'-lpython{sysconfig.get_config_var("LDVERSION")}', '-Wl,--as-needed'] \
-        if pylib else []
+        if pylib and sysconfig.get_config_var('Py_ENABLE_SHARED') else []
     subprocess.run([rt_build.compiler(), '-O2', '-pthread', '-Wno-unused-result',
                     *[f'-I{d}' for d in inc], '-o', str(exe),
                     str(ROOT / 'benchmarks' / 'floor_rcl.c'), f'-L{lib}', f'-Wl,-rpath,{lib}',
@@ -622,11 +622,15 @@ def _build_rcl_floor(tmp: Path) -> Path:
 def _rcl_floor(seconds: float, domain: int, priority: int = 0) -> dict:
     """The plant-and-echo topology with both ends in C on rcl and no interpreter at all
     (benchmarks/floor_rcl.c): the floor of realtime_compiled_plant_compiled. ``priority``:
-    both processes under ``chrt -f priority`` (SCHED_FIFO; 0: normal priority)."""
+    both processes under ``chrt -f priority`` (SCHED_FIFO, every thread, the middleware's
+    too; 0: normal priority); without the right to it, says so instead of a figure."""
     e = Env(domain)
     try:
         exe = _build_rcl_floor(e.tmp)
         chrt = ['chrt', '-f', str(priority)] if priority else []
+        if chrt and subprocess.run([*chrt, 'true'], capture_output=True).returncode != 0:
+            return {'realtime_priority': priority, 'refused': 'chrt -f could not set '
+                    'SCHED_FIFO here (needs root, CAP_SYS_NICE or an rtprio limit)'}
         echo = e.start([*chrt, str(exe), 'echo'], 'floor-rcl-echo')
         _wait_log(echo, 'ready', 1, [echo])
         plant = e.start([*chrt, str(exe), 'plant', str(seconds)], 'floor-rcl-plant')
@@ -674,26 +678,28 @@ def _rss_mb(pid: int) -> float:
 
 
 def _mappings_kb(pid: int) -> dict:
-    """Rss [kB] of each mapping of ``pid`` (/proc/PID/smaps), keyed by (start, path)."""
-    out, key = {}, None
+    """(size, Rss) [kB] of each mapping of ``pid`` (/proc/PID/smaps), keyed by (start,
+    path): a mapping that grew in place (the heap, merged anonymous neighbours) keeps its
+    key, so only its growth counts."""
+    out, key, size = {}, None, 0
     for line in Path(f'/proc/{pid}/smaps').read_text().splitlines():
         head = line.split()
         if '-' in head[0] and not head[0].endswith(':'):
             start, end = (int(v, 16) for v in head[0].split('-'))
-            key = (head[0].split('-')[0], head[5] if len(head) > 5 else '[anon]',
-                   (end - start) // 1024)
+            key = (head[0].split('-')[0], head[5] if len(head) > 5 else '[anon]')
+            size = (end - start) // 1024
         elif head[0] == 'Rss:' and key is not None:
-            out[key] = int(head[1])
+            out[key] = (size, int(head[1]))
     return out
 
 
 def _rss_growth(before: dict, after: dict, top: int = 8) -> list:
     """The mappings whose Rss grew most between two ``_mappings_kb``: where an RSS
     figure's megabytes went (a new 18 MB mapping, the heap, a thread's arena)."""
-    grown = [(kb - before.get(k, 0), k) for k, kb in after.items()]
+    grown = [(rss - before.get(k, (0, 0))[1], k, size) for k, (size, rss) in after.items()]
     grown.sort(reverse=True)
-    return [{'start': k[0], 'path': k[1], 'size_kb': k[2], 'rss_added_kb': d,
-             'new': k not in before} for d, k in grown[:top] if d > 0]
+    return [{'start': k[0], 'path': k[1], 'size_kb': size, 'rss_added_kb': d,
+             'new': k not in before} for d, k, size in grown[:top] if d > 0]
 
 
 def bench_lockstep(quick: bool, domain: int, pingpong_rate: float, decimation: int = 1,

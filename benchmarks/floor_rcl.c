@@ -1,11 +1,11 @@
 /* The floor of the realtime benchmark in C on rcl, with no interpreter anywhere: the
  * plant-and-echo topology of floor_plant.py + echo_node.py, each end a C program.
  *
- *   floor_rcl plant SECONDS   a 1 kHz loop on absolute clock_nanosleep deadlines: each
- *                             tick takes the answers that arrived, counts the tick late when
- *                             none answered the previous tick's state (missing before the
- *                             first answer), as sim_plant's realtime mode and floor_plant.py
- *                             do, and publishes a JointState on /bench/ping; at the end one
+ *   floor_rcl plant SECONDS   plant_rt.c's realtime loop: an rcl wait set until 0.3 ms before
+ *                             each 1 kHz deadline, clock_nanosleep to it, the answers taken,
+ *                             the tick counted late when none answered the previous tick's
+ *                             state (missing before the first answer), a past deadline not
+ *                             caught up; a JointState on /bench/ping each tick; at the end one
  *                             line, "floor summary: {json}"
  *   floor_rcl echo            one Float64MultiArray on /bench/pong per JointState, from an
  *                             rcl wait set (what the compiled controller's thread does,
@@ -23,11 +23,14 @@
 #include <sensor_msgs/msg/joint_state.h>
 #include <std_msgs/msg/float64_multi_array.h>
 
+#include <errno.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+
+#define SLACK_NS 300000LL            /* plant_rt.c's: rcl_wait until this before the tick */
 
 static volatile sig_atomic_t stop_asked;
 
@@ -166,42 +169,42 @@ int main(int argc, char **argv)
         size_t nper = 0, ngaps = 0;
         int fresh = 0, any = 0;
         long long start = now_ns(), last_tick = 0, last_answer = 0;
-        struct timespec next;
-        clock_gettime(CLOCK_MONOTONIC, &next);
+        long long next = start + 1000000LL;
+        /* the loop of plant_rt.c's realtime mode: wait on the wait set until SLACK before the
+         * tick, sleep to the deadline, take what came (it answers this interval), tick; a
+         * deadline already past is not caught up */
         while (!stop_asked) {
-            next.tv_nsec += 1000000;
-            if (next.tv_nsec >= 1000000000) {
-                next.tv_nsec -= 1000000000;
-                next.tv_sec++;
-            }
-            /* until the deadline, take answers as they come (a wait set, as the node) */
-            for (;;) {
-                long long left = (long long)next.tv_sec * 1000000000LL + next.tv_nsec - now_ns();
-                if (left <= 0)
-                    break;
+            long long t = now_ns();
+            int got = 0;
+            if (t < next - SLACK_NS) {
                 CHECK(rcl_wait_set_clear(&ws));
                 CHECK(rcl_wait_set_add_subscription(&ws, &sub, NULL));
-                rcl_ret_t r = rcl_wait(&ws, left);
+                rcl_ret_t r = rcl_wait(&ws, next - SLACK_NS - t);
+                if (r != RCL_RET_OK && r != RCL_RET_TIMEOUT)
+                    break;
                 if (r == RCL_RET_TIMEOUT)
-                    break;
-                if (r != RCL_RET_OK)
-                    break;
-                int got = take_all(&sub, &answer);
-                for (int k = 0; k < got; k++) {
-                    long long t = now_ns();
-                    if (last_answer && ngaps < cap * 4)
-                        gaps[ngaps++] = t - last_answer;
-                    last_answer = t;
-                    if (fresh) {
-                        stale++;
-                    } else {
-                        fresh = any = 1;
-                        answers++;
-                    }
+                    rcl_reset_error();
+                got = take_all(&sub, &answer);
+            } else {
+                struct timespec ts = {(time_t)(next / 1000000000LL), (long)(next % 1000000000LL)};
+                while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
+                got = take_all(&sub, &answer);
+            }
+            for (int k = 0; k < got; k++) {
+                long long ta = now_ns();
+                if (last_answer && ngaps < cap * 4)
+                    gaps[ngaps++] = ta - last_answer;
+                last_answer = ta;
+                if (fresh) {
+                    stale++;
+                } else {
+                    fresh = any = 1;
+                    answers++;
                 }
             }
-            clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &next, NULL);
-            long long t = now_ns();
+            if (t < next - SLACK_NS)
+                continue;
+            t = now_ns();
             if (t - start >= (long long)(seconds * 1e9))
                 break;
             if (last_tick && nper < cap)
@@ -218,6 +221,9 @@ int main(int argc, char **argv)
             state.header.stamp.sec = (int32_t)(t / 1000000000LL);
             state.header.stamp.nanosec = (uint32_t)(t % 1000000000LL);
             (void)rcl_publish(&pub, &state, NULL);
+            next += 1000000LL;
+            if (next < t)                       /* fell behind: do not try to catch up */
+                next = t + 1000000LL;
         }
         long long steps = ticks > 1 ? ticks - 1 : 1;
         double p50 = pct_ms(per, nper, 0.5), p99 = pct_ms(per, nper, 0.99),

@@ -216,7 +216,10 @@ class PointTrajectory:
         polys = coef.transpose(1, 0, 2).reshape(self.degree + 1, -1)
         x = self.x
         if center is not None:
-            polys[0] -= np.tile(center, self.t.size - 1)         # coef is a temporary
+            # in place: ``coef`` must be a temporary (``_coef`` builds one per call), since
+            # with one segment the reshape is a view of it (a copy would cost 14 MB per
+            # 100,000 points)
+            polys[0] -= np.tile(center, self.t.size - 1)
             x = x - center
         at_points = np.abs(x).max(axis=0)
         floor = np.tile(at_points, self.t.size - 1)              # the same axis, every segment

@@ -46,7 +46,11 @@ class Event:
     urgent: bool = False             # publish diagnostics now, not at the next period
 
 
-_NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?')
+# what changes from one message of a kind to the next: values (a decimal point or an exponent),
+# stamps and counts (4 digits or more), nan and inf; not a name's digits (joint1), an axis
+# ([3]) or a small count, which tell two messages apart
+_NUMBER = re.compile(r'(?<![\w.])[-+]?(?:\d+\.\d*(?:[eE][-+]?\d+)?|\.\d+(?:[eE][-+]?\d+)?'
+                     r'|\d+[eE][-+]?\d+|\d{4,}|nan|inf)(?![\w.])', re.IGNORECASE)
 
 
 class LogThrottle:
@@ -54,16 +58,20 @@ class LogThrottle:
 
     rclpy's ``throttle_duration_sec`` keys on the call site, and the node logs every WARN
     from one: a refusal that followed another, different WARN within 1 s never reached the
-    log. Here the kind is the text with its numbers replaced, so a fault that repeats at
-    1 kHz with a new stamp in each message is still one line per period, while a different
-    message is logged at once. The next line of a kind says how many were held back.
-    ``now`` is a steady clock reading in seconds (no clock here). At most ``kinds`` kinds
-    are remembered; past that, those outside their period are forgotten first.
+    log. Here the kind is the text with its values replaced (``_NUMBER``: decimals, stamps,
+    nan, inf), so a fault that repeats at 1 kHz with a new stamp in each message is still one
+    line per period, while a different message (another axis, another joint) is logged at
+    once. The next line of a kind says how many were held back. Whatever the kinds, at most
+    ``lines`` lines a period go out in all (rclpy's throttle had one a call site), the rest
+    held back and counted the same way. ``now`` is a steady clock reading in seconds (no
+    clock here). At most ``kinds`` kinds are remembered; past that, those outside their
+    period are forgotten first.
     """
 
-    def __init__(self, period: float = 1.0, kinds: int = 256) -> None:
-        self.period, self.kinds = float(period), int(kinds)
+    def __init__(self, period: float = 1.0, kinds: int = 256, lines: int = 20) -> None:
+        self.period, self.kinds, self.lines = float(period), int(kinds), int(lines)
         self._last: dict[str, list] = {}            # kind -> [time logged, held back since]
+        self._sent: list[float] = []                # when the lines of the last period went
         self._lock = threading.Lock()               # the node reports from several threads
 
     def admit(self, message: str, now: float) -> str | None:
@@ -78,15 +86,27 @@ class LogThrottle:
         if entry is not None and now - entry[0] < self.period:
             entry[1] += 1
             return None
+        self._sent = [t for t in self._sent if now - t < self.period]
+        if len(self._sent) >= self.lines:           # the cap of all kinds together
+            if entry is None:
+                entry = self._remember(kind, float('-inf'), now)   # never logged yet
+            entry[1] += 1
+            return None
+        self._sent.append(now)
         held = entry[1] if entry is not None else 0
-        if entry is None and len(self._last) >= self.kinds:
-            self._last = {k: e for k, e in self._last.items() if now - e[0] < self.period}
-            while len(self._last) >= self.kinds:
-                self._last.pop(next(iter(self._last)))
-        self._last[kind] = [now, 0]
+        entry = self._remember(kind, now, now) if entry is None else entry
+        entry[0], entry[1] = now, 0
         if held:
             return f'{message} ({held} more like it held back since the last such line)'
         return message
+
+    def _remember(self, kind: str, logged: float, now: float) -> list:
+        if len(self._last) >= self.kinds:
+            self._last = {k: e for k, e in self._last.items() if now - e[0] < self.period}
+            while len(self._last) >= self.kinds:
+                self._last.pop(next(iter(self._last)))
+        entry = self._last[kind] = [logged, 0]
+        return entry
 
 
 @dataclass(frozen=True)

@@ -854,6 +854,7 @@ Rt *ibnlf_rt_create(void *node, void *context, const char *const *names, i64 njo
      * ring first wrapped in (the blackout's reference phase, performance.md) */
     for (size_t o = 0; o < sizeof *rt; o += 4096)
         ((volatile char *)rt)[o] = 0;
+    ((volatile char *)rt)[sizeof *rt - 1] = 0;       /* the last page, wherever it starts */
     rt->node = node;
     rt->context = context;
     rt->njoints = (int)njoints;

@@ -255,6 +255,8 @@ class HotPath:
         """The transport ports of the /joint_states subscription's network flow endpoints
         (or, with ``other``, of that rclpy subscription): the state asks for a flow of its own,
         so that no other topic's fragments (an 18 MB reference) queue before it."""
+        if self.h is None:
+            raise HotPathUnavailable('the compiled hot path was destroyed')
         sub = self.lib.ibnlf_rt_state_sub(self.h) if other is None else other.handle.pointer
         ports = (ctypes.c_int * 16)()
         n = self.lib.ibnlf_rt_sub_ports(sub, ports, 16)

@@ -6,6 +6,8 @@ participant) a state waited behind the fragments of an 18 MB reference: the comp
 for unique network flow endpoints; this checks that the middleware gave them, i.e. that the
 state's port is one no other subscription of the node listens on."""
 
+import os
+
 import pytest
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory
@@ -28,6 +30,9 @@ def hot(ros):
         hp.destroy()
 
 
+@pytest.mark.skipif(os.environ.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') !=
+                    'rmw_fastrtps_cpp', reason='network flow endpoints are what rmw_fastrtps '
+                    'reports; other middlewares answer UNSUPPORTED')
 def test_the_state_subscription_has_a_network_flow_of_its_own(ros, hot):
     ref = ros.node.create_subscription(MultiDOFJointTrajectory, '/ibnlf_test/reference',
                                        lambda m: None, REFERENCE_QOS, raw=True)

@@ -147,25 +147,50 @@ def test_a_target_is_refused_outside_the_box_near_a_face_or_not_finite_with_the_
 
 def test_the_log_throttle_holds_back_repeats_but_never_a_different_message():
     """One log line per kind of message and period: a different WARN within the period is
-    logged at once (rclpy's call-site throttle hid it), a repeat with new numbers is not,
+    logged at once (rclpy's call-site throttle hid it), a repeat with new values is not,
     and the next line of that kind says how many were held back."""
     th = LogThrottle(1.0)
-    first = 'fault stamp=1000000: joint_states has NaN position [1.0, nan, 0.5]'
+    nan_at = 'fault stamp={}: JointState position is not finite: {}'
+    first = nan_at.format(1000000, '[1.0, nan, 0.5]')
     assert th.admit(first, 10.0) == first
-    assert th.admit('fault stamp=1001000: joint_states has NaN position [2.5e-3, nan, 0]',
-                    10.001) is None
+    # new stamp, new values, NaN elsewhere, inf: the same kind
+    assert th.admit(nan_at.format(1001000, '[2.5e-3, 1.2, nan]'), 10.001) is None
+    assert th.admit(nan_at.format(1002000, '[-inf, 0.25, 1.0]'), 10.002) is None
     refusal = "reference refused, previous one kept: frame_id 'map' is not base_frame 'world'"
-    assert th.admit(refusal, 10.002) == refusal
+    assert th.admit(refusal, 10.003) == refusal
     assert th.admit(refusal, 10.5) is None
     for k in range(3, 10):
-        assert th.admit(f'fault stamp={k}: joint_states has NaN position [{k}, nan, 0]',
+        assert th.admit(nan_at.format(1000000 + k * 1000, f'[{k}.5, nan, 0.0]'),
                         10.0 + k / 100) is None
-    late = th.admit('fault stamp=9: joint_states has NaN position [1, nan, 0]', 11.0)
-    assert late.startswith('fault stamp=9: ') and '(8 more like it held back' in late
-    assert th.admit(refusal, 11.002).endswith('(1 more like it held back since the last '
+    late = th.admit(nan_at.format(2000000, '[0.1, nan, 0.0]'), 11.0)
+    assert late.startswith('fault stamp=2000000: ') and '(9 more like it held back' in late
+    assert th.admit(refusal, 11.003).endswith('(1 more like it held back since the last '
                                               'such line)')
-    # and the count starts again after each line
-    assert th.admit(refusal, 12.01) == refusal
+    assert th.admit(refusal, 12.01) == refusal      # the count starts again after each line
+
+
+@pytest.mark.parametrize('a, b', [
+    ('reference leaves the constraint set on axis [1]: max |x_d| = [0.3, 0.6, 0.8], '
+     'expected < kc = [0.25, 1.3, 1.3]',
+     'reference leaves the constraint set on axis [3]: max |x_d| = [0.2, 0.6, 1.8], '
+     'expected < kc = [0.25, 1.3, 1.3]'),
+    ("JointState lacks joints ['joint1']: got names ['a']",
+     "JointState lacks joints ['joint2']: got names ['a']")])
+def test_the_log_throttle_tells_axes_and_joints_apart(a, b):
+    """A name's digits and an axis are not values: two refusals that differ only there are
+    two messages, both logged."""
+    th = LogThrottle(1.0)
+    assert th.admit(a, 0.0) == a and th.admit(b, 0.01) == b
+
+
+def test_the_log_throttle_caps_all_kinds_together_and_counts_what_it_held():
+    """However many kinds, at most ``lines`` lines a period (rclpy's throttle had one a
+    call site); a kind held by the cap is counted on its next line."""
+    th = LogThrottle(1.0, lines=20)
+    out = [th.admit(f'refused: reason {chr(97 + i)}', 0.0 + i * 1e-3) for i in range(25)]
+    assert sum(o is not None for o in out) == 20 and out[20:] == [None] * 5
+    again = th.admit('refused: reason y', 1.5)
+    assert again == 'refused: reason y (1 more like it held back since the last such line)'
 
 
 def test_the_log_throttle_forgets_old_kinds_first_and_stays_bounded():
@@ -175,5 +200,5 @@ def test_the_log_throttle_forgets_old_kinds_first_and_stays_bounded():
     assert th.admit('e refused', 1.05) == 'e refused'      # a, at 0.0, is outside its period
     assert th.admit('b refused', 1.05) is None              # b (0.1) is still inside: kept
     for i in range(100):
-        th.admit(f'text {"xyz"[i % 3]}{i % 7} refused', 2.0)
+        th.admit(f'text {"xyz"[i % 3]}{i % 7} refused', 2.0 + i * 1e-4)
     assert len(th._last) <= 4
