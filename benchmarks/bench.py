@@ -598,6 +598,18 @@ def _rclpy_floor(seconds: float, domain: int) -> dict:
     return json.loads(log.split('floor summary: ')[-1].splitlines()[0])
 
 
+_RCL_FLOOR: list = []          # (TemporaryDirectory, exe): built once per benchmark run
+
+
+def _rcl_floor_exe() -> Path:
+    """benchmarks/floor_rcl.c built once for this process (the floors' plant and echo, the
+    realtime runs' listener)."""
+    if not _RCL_FLOOR:
+        tmp = tempfile.TemporaryDirectory(prefix='ibnlf-floor-rcl-')
+        _RCL_FLOOR.append((tmp, _build_rcl_floor(Path(tmp.name))))
+    return _RCL_FLOOR[0][1]
+
+
 def _build_rcl_floor(tmp: Path) -> Path:
     """benchmarks/floor_rcl.c built with cc against the compiled hot paths' rcl."""
     from ibnlf_ros.nodes import rt_build
@@ -626,7 +638,7 @@ def _rcl_floor(seconds: float, domain: int, priority: int = 0) -> dict:
     too; 0: normal priority); without the right to it, says so instead of a figure."""
     e = Env(domain)
     try:
-        exe = _build_rcl_floor(e.tmp)
+        exe = _rcl_floor_exe()
         chrt = ['chrt', '-f', str(priority)] if priority else []
         if chrt and subprocess.run([*chrt, 'true'], capture_output=True).returncode != 0:
             return {'realtime_priority': priority, 'refused': 'chrt -f could not set '
@@ -743,39 +755,34 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
     the plant's, ``priority`` both nodes' ``realtime_priority`` (0: off). Beside the plant's
     late/missing counts and tick periods: the gaps between the controller's answers
     (``command_gap_ms``), from their DDS source timestamps (when the controller published
-    them, not when this process took them), taken by a listener here between the first
-    answer and the plant's exit."""
+    them, not when the listener took them), taken between the first answer and the plant's
+    exit by ``floor_rcl listen`` (in C: an rclpy listener here took 40 % of a core, a load
+    on the 2 cores it measured; docs/performance.md)."""
     e = Env(domain)
     dur = 3.0 if quick else 10.0
-    sent: list[int] = []
-
-    def on_command(msg, info):
-        if msg.layout.dim and msg.layout.dim[0].label.startswith('stamp='):
-            sent.append(info['source_timestamp'])
+    stamps = e.tmp / 'command-stamps.txt'
     try:
         e.start([str(LIB / 'reference'), '--ros-args', '--params-file', str(PAPER)], 'reference')
         e.start([str(LIB / 'controller'), '--ros-args', '--params-file', str(PAPER),
                  '-p', 'state_timeout:=1.0', '-p', f'state_decimation:={decimation}',
                  '-p', f'hot_path:={hot_path}', '-p', f'realtime_priority:={priority}'],
                 'controller')
+        e.env['FLOOR_RCL_PONG'] = '/effort_controller/commands'
+        listener = e.start([str(_rcl_floor_exe()), 'listen', str(stamps)], 'listener')
+        del e.env['FLOOR_RCL_PONG']
+        _wait_log(listener, 'ready', 1, [listener])
         time.sleep(3.0)
-        from std_msgs.msg import Float64MultiArray
-        with _test_node(domain) as (node, ex):
-            node.create_subscription(Float64MultiArray, '/effort_controller/commands',
-                                     on_command, 1000)
-            plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
-                             '-p', 'mode:=realtime', '-p', f'duration:={dur}',
-                             '-p', f'hot_path:={plant_hot_path}',
-                             '-p', f'realtime_priority:={priority}'], 'plant')
-            deadline = time.monotonic() + 600
-            while plant.poll() is None and time.monotonic() < deadline:
-                ex.spin_once(timeout_sec=0.05)
-            plant.wait(10)
+        plant = e.start([str(LIB / 'plant'), '--ros-args', '--params-file', str(PAPER),
+                         '-p', 'mode:=realtime', '-p', f'duration:={dur}',
+                         '-p', f'hot_path:={plant_hot_path}',
+                         '-p', f'realtime_priority:={priority}'], 'plant')
+        plant.wait(600)
     finally:
         e.stop_all()
     log = (e.tmp / 'plant.log').read_text()
     s = json.loads(log.split('plant summary: ')[-1].splitlines()[0])
-    gaps = np.diff(np.array(sent, dtype=np.int64)) * 1e-6 if len(sent) > 1 else np.zeros(1)
+    sent = np.loadtxt(stamps, dtype=np.int64, ndmin=1) if stamps.exists() else np.zeros(0)
+    gaps = np.diff(sent) * 1e-6 if len(sent) > 1 else np.zeros(1)
     return {'duration_s': dur, 'late_or_missing_percent': s['late_or_missing_percent'],
             'late': s['late'], 'missing': s['missing'], 'steps': s['steps'],
             'stale_answers': s['stale_answers'],

@@ -10,6 +10,19 @@
  *   floor_rcl echo            one Float64MultiArray on /bench/pong per JointState, from an
  *                             rcl wait set (what the compiled controller's thread does,
  *                             without the law), until SIGINT/SIGTERM
+ *   floor_rcl listen FILE     the realtime benchmark's listener on the commands: the DDS
+ *                             source timestamp [ns] of every Float64MultiArray on
+ *                             /bench/pong whose first dimension's label starts with
+ *                             "stamp=" (a command that answered a state), one a line into
+ *                             FILE at SIGINT/SIGTERM; in C so that the instrument does not
+ *                             load the 2 cores it measures (an rclpy subscriber taking 1,000
+ *                             messages a second used 40 % of a core)
+ *
+ * FLOOR_RCL_PING / FLOOR_RCL_PONG name other topics (/joint_states, /effort_controller/
+ * commands: one end then faces a node of the package, and each half of the package's loop
+ * can be measured against the floor's other half), FLOOR_RCL_Q the three positions the plant
+ * sends (zeros by default), FLOOR_RCL_LATE_LOG a file for the plant's late ticks (tick,
+ * seconds since the start), to see when they happen.
  *
  * bench.py's floors build it with cc against the same rcl as the compiled hot paths
  * (rt_build.ros_prefix) and run both at normal priority, or both on SCHED_FIFO with
@@ -81,13 +94,93 @@ static int take_all(rcl_subscription_t *sub, void *msg)
     return n;
 }
 
+/* floor_rcl listen FILE (the header) */
+static int listen_main(const char *path)
+{
+    if (getenv("ROS_AUTOMATIC_DISCOVERY_RANGE") == NULL)
+        setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST", 1);
+    signal(SIGINT, on_signal);
+    signal(SIGTERM, on_signal);
+    const char *pong = getenv("FLOOR_RCL_PONG") ? getenv("FLOOR_RCL_PONG") : "/bench/pong";
+    rcl_allocator_t alloc = rcl_get_default_allocator();
+    rcl_init_options_t io = rcl_get_zero_initialized_init_options();
+    CHECK(rcl_init_options_init(&io, alloc));
+    rcl_context_t ctx = rcl_get_zero_initialized_context();
+    CHECK(rcl_init(0, NULL, &io, &ctx));
+    rcl_node_t node = rcl_get_zero_initialized_node();
+    rcl_node_options_t no = rcl_node_get_default_options();
+    CHECK(rcl_node_init(&node, "bench_listener", "", &ctx, &no));
+    rcl_subscription_t sub = rcl_get_zero_initialized_subscription();
+    rcl_subscription_options_t so = rcl_subscription_get_default_options();
+    so.qos.depth = 1000;                      /* the rclpy listener's depth */
+    CHECK(rcl_subscription_init(&sub, &node,
+                                ROSIDL_GET_MSG_TYPE_SUPPORT(std_msgs, msg, Float64MultiArray),
+                                pong, &so));
+    rcl_wait_set_t ws = rcl_get_zero_initialized_wait_set();
+    CHECK(rcl_wait_set_init(&ws, 1, 0, 0, 0, 0, 0, &ctx, alloc));
+    std_msgs__msg__Float64MultiArray m;
+    std_msgs__msg__Float64MultiArray__init(&m);
+    size_t cap = 1 << 16, n = 0;
+    long long *ts = malloc(cap * sizeof *ts);
+    if (ts == NULL)
+        return 1;
+    printf("floor_rcl listen: ready\n");
+    fflush(stdout);
+    while (!stop_asked) {
+        CHECK(rcl_wait_set_clear(&ws));
+        CHECK(rcl_wait_set_add_subscription(&ws, &sub, NULL));
+        rcl_ret_t r = rcl_wait(&ws, 100000000LL);
+        if (r == RCL_RET_TIMEOUT) {
+            rcl_reset_error();
+            continue;
+        }
+        if (r != RCL_RET_OK)
+            break;
+        rmw_message_info_t info;
+        while (rcl_take(&sub, &m, &info, NULL) == RCL_RET_OK) {
+            if (m.layout.dim.size == 0 || m.layout.dim.data[0].label.data == NULL ||
+                strncmp(m.layout.dim.data[0].label.data, "stamp=", 6) != 0)
+                continue;
+            if (n == cap) {
+                long long *more = realloc(ts, 2 * cap * sizeof *ts);
+                if (more == NULL)
+                    break;
+                ts = more;
+                cap *= 2;
+            }
+            ts[n++] = (long long)info.source_timestamp;
+        }
+    }
+    FILE *f = fopen(path, "w");
+    if (f == NULL) {
+        fprintf(stderr, "floor_rcl listen: cannot write %s: %s\n", path, strerror(errno));
+        return 1;
+    }
+    for (size_t k = 0; k < n; k++)
+        fprintf(f, "%lld\n", ts[k]);
+    fclose(f);
+    free(ts);
+    std_msgs__msg__Float64MultiArray__fini(&m);
+    (void)rcl_wait_set_fini(&ws);
+    (void)rcl_subscription_fini(&sub, &node);
+    (void)rcl_node_fini(&node);
+    (void)rcl_shutdown(&ctx);
+    (void)rcl_context_fini(&ctx);
+    return 0;
+}
+
 int main(int argc, char **argv)
 {
-    if (argc < 2 || (strcmp(argv[1], "plant") != 0 && strcmp(argv[1], "echo") != 0) ||
-        (strcmp(argv[1], "plant") == 0 && (argc < 3 || atof(argv[2]) <= 0.0))) {
-        fprintf(stderr, "usage: floor_rcl plant SECONDS | floor_rcl echo\n");
+    if (argc < 2 || (strcmp(argv[1], "plant") != 0 && strcmp(argv[1], "echo") != 0 &&
+                     strcmp(argv[1], "listen") != 0) ||
+        (strcmp(argv[1], "plant") == 0 && (argc < 3 || atof(argv[2]) <= 0.0)) ||
+        (strcmp(argv[1], "listen") == 0 && argc < 3)) {
+        fprintf(stderr, "usage: floor_rcl plant SECONDS | floor_rcl echo | "
+                        "floor_rcl listen FILE\n");
         return 2;
     }
+    if (strcmp(argv[1], "listen") == 0)
+        return listen_main(argv[2]);
     int plant = strcmp(argv[1], "plant") == 0;
     double seconds = plant ? atof(argv[2]) : 0.0;
     if (getenv("ROS_AUTOMATIC_DISCOVERY_RANGE") == NULL)
@@ -113,10 +206,13 @@ int main(int argc, char **argv)
     rcl_publisher_options_t po = rcl_publisher_get_default_options();
     rcl_subscription_t sub = rcl_get_zero_initialized_subscription();
     rcl_subscription_options_t so = rcl_subscription_get_default_options();
-    CHECK(rcl_publisher_init(&pub, &node, plant ? js : fa, plant ? "/bench/ping" : "/bench/pong",
-                             &po));
-    CHECK(rcl_subscription_init(&sub, &node, plant ? fa : js,
-                                plant ? "/bench/pong" : "/bench/ping", &so));
+    /* FLOOR_RCL_PING / FLOOR_RCL_PONG: other topic names, so that one end can face a node of
+     * the package (/joint_states, /effort_controller/commands) and the other half of the
+     * package's loop is measured alone; FLOOR_RCL_Q: the positions the plant sends */
+    const char *ping = getenv("FLOOR_RCL_PING") ? getenv("FLOOR_RCL_PING") : "/bench/ping";
+    const char *pong = getenv("FLOOR_RCL_PONG") ? getenv("FLOOR_RCL_PONG") : "/bench/pong";
+    CHECK(rcl_publisher_init(&pub, &node, plant ? js : fa, plant ? ping : pong, &po));
+    CHECK(rcl_subscription_init(&sub, &node, plant ? fa : js, plant ? pong : ping, &so));
 
     sensor_msgs__msg__JointState state;
     std_msgs__msg__Float64MultiArray answer;
@@ -128,6 +224,13 @@ int main(int argc, char **argv)
         rosidl_runtime_c__String__assign(&state.name.data[j], names[j]);
     rosidl_runtime_c__double__Sequence__init(&state.position, 3);
     rosidl_runtime_c__double__Sequence__init(&state.velocity, 3);
+    if (getenv("FLOOR_RCL_Q") != NULL &&
+        sscanf(getenv("FLOOR_RCL_Q"), "%lf,%lf,%lf", &state.position.data[0],
+               &state.position.data[1], &state.position.data[2]) != 3) {
+        fprintf(stderr, "floor_rcl: FLOOR_RCL_Q must be three numbers a,b,c, got '%s'\n",
+                getenv("FLOOR_RCL_Q"));
+        return 2;
+    }
     rosidl_runtime_c__double__Sequence__init(&answer.data, 3);
 
     rcl_wait_set_t ws = rcl_get_zero_initialized_wait_set();
@@ -168,6 +271,8 @@ int main(int argc, char **argv)
         long long ticks = 0, late = 0, missing = 0, answers = 0, stale = 0;
         size_t nper = 0, ngaps = 0;
         int fresh = 0, any = 0;
+        FILE *late_log = getenv("FLOOR_RCL_LATE_LOG") ? fopen(getenv("FLOOR_RCL_LATE_LOG"), "w")
+                                                      : NULL;
         long long start = now_ns(), last_tick = 0, last_answer = 0;
         long long next = start + 1000000LL;
         /* the loop of plant_rt.c's realtime mode: wait on the wait set until SLACK before the
@@ -215,6 +320,8 @@ int main(int argc, char **argv)
                     late++;
                 else
                     missing++;
+                if (late_log != NULL)           /* FLOOR_RCL_LATE_LOG: when, for a profile */
+                    fprintf(late_log, "%lld %.6f\n", ticks, (double)(t - start) * 1e-9);
             }
             ticks++;
             fresh = 0;
@@ -236,6 +343,8 @@ int main(int argc, char **argv)
                ticks, late, missing, answers, stale, 100.0 * (double)(late + missing) / steps,
                p50, p99, pmax, g99, gmax);
         fflush(stdout);
+        if (late_log != NULL)
+            fclose(late_log);
         free(per);
         free(gaps);
     }

@@ -9,7 +9,9 @@ map one to one. ``STATE_TOPICS`` are those older ``geometry_msgs/Vector3Stamped`
 still published when ``state_vector_topics`` is true.
 
 This module also reads the message back from its CDR bytes (vectorised, for 1 kHz bags)
-and checks its labels: the analysis, replay and live view share it.
+and checks its labels: the analysis, replay and live view share it. ``StateEncoder`` is the
+inverse: the controller's drain writes a batch of samples' messages into copies of one
+template's bytes and publishes them serialized, with no Python message object per sample.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import struct
 import numpy as np
 
 __all__ = ['STATE_TOPIC', 'STATE_TYPE', 'VECTOR_TYPE', 'STATE_TOPICS', 'STATE_LABELS',
-           'AXES', 'StateLayoutError', 'labels_of', 'columns', 'decode_state_batch',
-           'decode_state']
+           'AXES', 'StateLayoutError', 'StateEncoder', 'state_template', 'labels_of', 'columns',
+           'decode_state_batch', 'decode_state']
 
 STATE_TOPIC = 'controller_state'                   # ~/controller_state
 STATE_TYPE = 'sensor_msgs/msg/JointState'
@@ -175,3 +177,71 @@ def decode_state_batch(raws: list, topic: str = STATE_TOPIC):
         t[ok] = sec * 1_000_000_000 + nsec
         v[ok] = a[:, off:off + 8 * n].copy().view('<f8')
     return t, labels, v
+
+
+INT32 = (-2 ** 31, 2 ** 31 - 1)
+
+
+def state_template(frame_id: str, labels=STATE_LABELS) -> bytes:
+    """The CDR bytes (little-endian, plain CDR, padding zero, no slack after the end) of the
+    controller's JointState with these labels, one zero position per label, stamp 0 and
+    no velocity or effort: what rosbags' serialiser gives for that message."""
+    b = bytearray(b'\x00\x01\x00\x00')
+
+    def align(k: int) -> None:
+        b.extend(bytes(-(len(b) - 4) % k))      # CDR aligns from after the 4-byte header
+
+    def u32(v: int) -> None:
+        align(4)
+        b.extend(struct.pack('<I', v))
+
+    def string(text: str) -> None:
+        data = text.encode() + b'\x00'
+        u32(len(data))
+        b.extend(data)
+
+    b.extend(struct.pack('<iI', 0, 0))            # header.stamp
+    string(frame_id)
+    u32(len(labels))
+    for lab in labels:
+        string(lab)
+    u32(len(labels))                             # position
+    align(8)
+    b.extend(bytes(8 * len(labels)))
+    u32(0)                                       # velocity
+    u32(0)                                       # effort
+    return bytes(b)
+
+
+class StateEncoder:
+    """State messages as CDR bytes, many at once: each is a copy of ``state_template``'s
+    bytes with the stamp and the values written in. Only those differ between two samples'
+    messages, so the bytes are the message's own (test/unit/nodes/test_state_message.py
+    holds them to rosbags' serialiser and reads them back with rclpy, rosbags and mcap)."""
+
+    def __init__(self, frame_id: str, topic: str = STATE_TOPIC) -> None:
+        template = state_template(frame_id)
+        _, frame, labels, off, n = labels_of(template, topic)
+        if frame != frame_id or tuple(labels) != STATE_LABELS or n != len(STATE_LABELS):
+            raise StateLayoutError(f'{topic}: the template does not read back as written '
+                                   f'(frame {frame!r}, {n} labels)')
+        self.template = np.frombuffer(template, dtype=np.uint8)
+        self.offset, self.count = off, n
+
+    def encode(self, stamps_ns, values) -> np.ndarray:
+        """(m, bytes) uint8: row k the message of stamp ``stamps_ns[k]`` [ns] and values
+        ``values[k]`` (m, count), in STATE_LABELS' order. A stamp whose seconds do not fit
+        header.stamp.sec (int32) raises ValueError, as setting the message's field would."""
+        t = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        v = np.asarray(values, dtype=np.float64).reshape(len(t), self.count)
+        sec, nsec = np.divmod(t, 1_000_000_000)
+        if t.size and (sec.min() < INT32[0] or sec.max() > INT32[1]):
+            bad = int(t[(sec < INT32[0]) | (sec > INT32[1])][0])
+            raise ValueError(f'stamp {bad} ns: its seconds do not fit header.stamp.sec '
+                             f'(int32, {INT32[0]}..{INT32[1]})')
+        out = np.repeat(self.template[None], len(t), axis=0)
+        out[:, 4:8] = sec.astype('<i4')[:, None].view(np.uint8)
+        out[:, 8:12] = nsec.astype('<u4')[:, None].view(np.uint8)
+        out[:, self.offset:self.offset + 8 * self.count] = \
+            np.ascontiguousarray(v, dtype='<f8').view(np.uint8)
+        return out

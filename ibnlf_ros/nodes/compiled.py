@@ -14,8 +14,9 @@ keeps its parameters, lifecycle, validation, references, services and diagnostic
   the same ``Supervisor`` the python path uses (``on_state`` with the same stamps and steady
   times, ``after_step`` with the same diagnostics, ``stale`` and ``fault``), so the counts
   and reports are the python path's; the state topics go out through the node's
-  ``_publish_state``; ~/parameters_in_effect is stamped with the first sample that used the
-  set. Records the ring had no room for are counted (``dropped_records`` in /diagnostics).
+  ``_publish_states``, the batch's at once; ~/parameters_in_effect is stamped with the
+  first sample that used the set. Records the ring had no room for are counted
+  (``dropped_records`` in /diagnostics).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from ..core.controller import INPUT_NAMES, check_plausible
 from ..core.supervisor import WARN, Event
 from ..offline.engine.one import CompiledModel
 from ..offline.engine.one import unsupported as _unsupported
+from ..state_layout import STATE_TOPICS
 from . import rt
 
 __all__ = ['CompiledPath', 'choose', 'DRAIN_PERIOD']
@@ -93,6 +95,31 @@ def _bad_state_reason(r, joints) -> str:
         return f'JointState lacks joints {missing}: got names {got}, expected {list(joints)}'
     return (f'JointState not finite: position {info[:3].tolist()}, velocity '
             f'{info[3:].tolist()}')
+
+
+# the diagnostics fields of ~/controller_state in the order of its labels (x_ref: the
+# reference sampled, the record's xd; the others the record's OneStep)
+_STATE_FIELDS = tuple(STATE_TOPICS.values())
+
+
+def _state_rows(recs, idx) -> np.ndarray:
+    """(m, 24) values of ~/controller_state for the records ``idx`` (STATE_LABELS' order)."""
+    d = recs['d'][idx]
+    return np.concatenate([recs['xd'][idx] if f == 'x_ref' else d[f] for f in _STATE_FIELDS],
+                          axis=1)
+
+
+def _diagnostics(d) -> SimpleNamespace:
+    """One record's OneStep as the StepDiagnostics of one robot that Supervisor.after_step
+    reads (rows of shape (1, 3))."""
+    return SimpleNamespace(
+        x=d['x'][None].copy(), z=d['z'][None].copy(), omega=d['omega'][None].copy(),
+        tau_x=d['tau_x'][None].copy(), tau_unsaturated=d['tau_unsaturated'][None].copy(),
+        weight_norms=d['weight_norms'][None].copy(), p_hat=d['p_hat'][None].copy(),
+        barrier_margin=d['barrier_margin'][None].copy(), shortfall=d['shortfall'][None].copy(),
+        saturated=np.array([bool(d['saturated'])]), violation=np.array([bool(d['violation'])]),
+        adapted_dt=np.array([float(d['adapted_dt'])]), dt_capped=bool(d['dt_capped']),
+        singular_value=None, near_singular=None)
 
 
 class CompiledPath:
@@ -191,24 +218,40 @@ class CompiledPath:
         if recs is None:
             return 0
         sup = node.sup
-        for r in recs:
-            kind, stamp, now = int(r['kind']), int(r['stamp_ns']), int(r['now_ns'])
-            self._apply_gen(int(r['gen']), stamp)
+        # the batch's columns as Python lists, once: a numpy scalar a field a record costs
+        # more than the step did (docs/performance.md, "The drain")
+        kinds, stamps = recs['kind'].tolist(), recs['stamp_ns'].tolist()
+        nows, gens, flags = recs['now_ns'].tolist(), recs['gen'].tolist(), recs['flags'].tolist()
+        d_all = recs['d']
+        # the samples after_step can report something on (it returns nothing for the rest);
+        # a new parameter set within the batch may change near_bound: then all of them
+        if max(gens) > self._gen_seen:
+            noisy = [True] * len(kinds)
+        else:
+            noisy = ((d_all['dt_capped'] != 0) | (d_all['violation'] != 0)
+                     | (d_all['saturated'] != 0)
+                     | (d_all['barrier_margin'].min(axis=1) < sup.settings.near_bound)).tolist()
+        taus = recs['tau']
+        publish, last = [], None
+        for i, kind in enumerate(kinds):
+            stamp, now = stamps[i], nows[i]
+            self._apply_gen(gens[i], stamp)
             if kind == rt.K_BAD_STATE:
                 sup.last_state_at = now
-                self._fault(f'bad JointState skipped: {_bad_state_reason(r, node.joints)}',
-                            r)
+                self._fault(f'bad JointState skipped: '
+                            f'{_bad_state_reason(recs[i], node.joints)}', recs[i])
                 continue
             if kind == rt.K_STALE:
                 reason = sup.stale(now) or (f'stale state: no JointState for '
-                                            f'{float(r["info"][0]):.3f} s (state_timeout '
+                                            f'{float(recs[i]["info"][0]):.3f} s (state_timeout '
                                             f'{sup.settings.state_timeout:g} s, steady clock)')
-                self._fault(reason, r)
+                self._fault(reason, recs[i])
                 continue
             dt, events = sup.on_state(stamp, now)
             for e in events:
                 node._report(e)
             if kind == rt.K_REFUSED:
+                r = recs[i]
                 code = int(r['code'])
                 why = ('x_ref: no reference yet' if code == rt.F_NO_REFERENCE else
                        f'x_ref {r["info"][:3].tolist()} leaves the constraint set |x_i| < '
@@ -216,31 +259,26 @@ class CompiledPath:
                        _domain_reason(r))
                 self._fault(f'control step refused: {why}', r)
                 continue
-            d = r['d']
-            if int(r['flags']) & rt.F_HOLD:
-                x = d['x'].copy()
+            if flags[i] & rt.F_HOLD:
+                x = d_all['x'][i].copy()
                 self._hold_peak = np.abs(x)
                 node._ref_peak = self.peak()
                 node._report(Event(WARN, f'no reference yet: holding x = {x.tolist()}'))
-            diag = SimpleNamespace(
-                x=d['x'][None].copy(), z=d['z'][None].copy(), omega=d['omega'][None].copy(),
-                tau_x=d['tau_x'][None].copy(), tau_unsaturated=d['tau_unsaturated'][None].copy(),
-                weight_norms=d['weight_norms'][None].copy(), p_hat=d['p_hat'][None].copy(),
-                barrier_margin=d['barrier_margin'][None].copy(),
-                shortfall=d['shortfall'][None].copy(),
-                saturated=np.array([bool(d['saturated'])]),
-                violation=np.array([bool(d['violation'])]),
-                adapted_dt=np.array([float(d['adapted_dt'])]), dt_capped=bool(d['dt_capped']),
-                singular_value=None, near_singular=None)
-            xd = r['xd'].copy()
-            node._x_last = diag.x[0]
-            node._ref_now = (xd, r['dxd'].copy(), r['ddxd'].copy())
-            node._last_cmd = r['tau'].copy()
+            node._last_cmd = taus[i]          # a row of this batch's own copy of the records
             node.samples += 1
-            for e in sup.after_step(diag, node.params.kc, node.params.effort_limit, dt):
-                node._report(e)
+            last = i
+            if noisy[i]:
+                for e in sup.after_step(_diagnostics(d_all[i]), node.params.kc,
+                                        node.params.effort_limit, dt):
+                    node._report(e)
             if node.samples % node.decimation == 0:
-                node._publish_state(stamp, diag, xd)
+                publish.append(i)
+        if last is not None:
+            r = recs[last]
+            node._x_last = r['d']['x'].copy()
+            node._ref_now = (r['xd'].copy(), r['dxd'].copy(), r['ddxd'].copy())
+        if publish:
+            node._publish_states(recs['stamp_ns'][publish], _state_rows(recs, publish))
         node._ref_peak = self.peak()
         return len(recs)
 

@@ -20,7 +20,6 @@ then nothing. ``autostart`` (default true) configures and activates at start-up,
 
 from __future__ import annotations
 
-import array
 import os
 import threading
 import time
@@ -56,7 +55,7 @@ from ..params.controller import (
     weights_identity,
 )
 from ..params.ros import declare_schema, install_validator, read_schema
-from ..state_layout import STATE_LABELS, STATE_TOPIC, STATE_TOPICS
+from ..state_layout import STATE_LABELS, STATE_TOPIC, STATE_TOPICS, StateEncoder
 from .cdr import trajectory_from_cdr
 from .compiled import DRAIN_PERIOD, CompiledPath
 from .compiled import choose as choose_hot_path
@@ -71,8 +70,8 @@ from .rt import HotPathUnavailable
 from .sched import apply_realtime_priority
 
 __all__ = ['ControllerNode', 'main', 'REFERENCE_QOS', 'STATE_TOPIC', 'STATE_TOPICS',
-           'STATE_LABELS', 'state_message', 'fill_state', 'PARAMETERS_QOS', 'LATCHED_QOS',
-           'PATH_POINTS', 'default_weights_path']
+           'STATE_LABELS', 'state_values', 'PARAMETERS_QOS', 'LATCHED_QOS', 'PATH_POINTS',
+           'default_weights_path']
 
 REFERENCE_QOS = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -89,24 +88,11 @@ _STATE_FIELDS = tuple(STATE_TOPICS.values())
 _S = TransitionCallbackReturn
 
 
-def state_message(frame_id: str) -> JointState:
-    """An empty ~/controller_state: its labels (name) set once, velocity and effort empty."""
-    m = JointState()
-    m.header.frame_id = frame_id
-    m.name = list(STATE_LABELS)
-    return m
-
-
-def fill_state(m: JointState, t_ns: int, d, xd) -> list:
-    """Stamp ``m`` with t_ns [ns] and put the sample's state in ``position``, in the order of
-    STATE_LABELS: x_ref is ``xd``, the rest row 0 of StepDiagnostics ``d``. Returns the eight
-    (3,) rows, for the older Vector3Stamped topics."""
-    rows = [xd if f == 'x_ref' else getattr(d, f)[0] for f in _STATE_FIELDS]
-    sec, nsec = divmod(int(t_ns), 1_000_000_000)
-    m.header.stamp.sec, m.header.stamp.nanosec = sec, nsec
-    # array('d') from the bytes: the setter takes it without a per-element check
-    m.position = array.array('d', np.concatenate(rows).astype(np.float64, copy=False).tobytes())
-    return rows
+def state_values(d, xd) -> np.ndarray:
+    """The (24,) values of one sample in the order of STATE_LABELS: x_ref is ``xd``, the
+    rest row 0 of StepDiagnostics ``d``."""
+    return np.concatenate([xd if f == 'x_ref' else getattr(d, f)[0]
+                           for f in _STATE_FIELDS]).astype(np.float64, copy=False)
 
 
 def default_weights_path(node_name: str) -> Path:
@@ -203,7 +189,8 @@ class ControllerNode(LifecycleNode):
         # (sensor_msgs/JointState: header.stamp, name = labels, position = values)
         self.state_pub = self.create_publisher(JointState, f'~/{STATE_TOPIC}', qos,
                                                event_callbacks=quiet)
-        self._state_msg = state_message(self.frame_id)
+        # ... published as bytes, written into copies of one template (StateEncoder)
+        self._state_enc = StateEncoder(self.frame_id)
         # the eight older Vector3Stamped topics, one a quantity, if asked for
         self.state_pubs = {}
         if values['state_vector_topics']:
@@ -750,21 +737,26 @@ class ControllerNode(LifecycleNode):
         for e in self.sup.after_step(d, self.params.kc, self.params.effort_limit, dt):
             self._report(e)
         if self.samples % self.decimation == 0:
-            self._publish_state(answered, d, xd)
+            self._publish_states([answered], state_values(d, xd)[None])
 
-    def _publish_state(self, t_ns: int, d, xd) -> None:
-        """The state of one sample, stamped t_ns [ns]: ~/controller_state, and the eight
-        Vector3Stamped topics if state_vector_topics. ``d`` is a StepDiagnostics (row 0 of
-        x, z, omega, tau_x, weight_norms, p_hat, barrier_margin is used), ``xd`` the reference
-        sampled (3,)."""
-        rows = fill_state(self._state_msg, t_ns, d, xd)   # reused: publish serialises at once
-        self.state_pub.publish(self._state_msg)
-        if self.state_pubs:
-            stamp = self._state_msg.header.stamp
-            for (name, pub), v in zip(self.state_pubs.items(), rows):
+    def _publish_states(self, stamps_ns, values) -> None:
+        """The states of samples stamped ``stamps_ns`` [ns] (m,) with ``values`` (m, 24) in
+        the order of STATE_LABELS: ~/controller_state serialized (StateEncoder), and, if
+        state_vector_topics, each sample's eight Vector3Stamped topics right after its
+        message (a reader of both forms sees them sample by sample, as before)."""
+        raws = self._state_enc.encode(stamps_ns, values)
+        if not self.state_pubs:
+            for raw in raws:
+                self.state_pub.publish(raw.tobytes())
+            return
+        for raw, t_ns, v in zip(raws, np.ravel(stamps_ns).tolist(),
+                                np.reshape(values, (-1, 24))):
+            self.state_pub.publish(raw.tobytes())
+            sec, nsec = divmod(int(t_ns), 1_000_000_000)
+            for k, (name, pub) in enumerate(self.state_pubs.items()):
                 mv = self._state_msgs[name]
-                mv.header.stamp.sec, mv.header.stamp.nanosec = stamp.sec, stamp.nanosec
-                mv.vector.x, mv.vector.y, mv.vector.z = v.tolist()
+                mv.header.stamp.sec, mv.header.stamp.nanosec = sec, nsec
+                mv.vector.x, mv.vector.y, mv.vector.z = v[3 * k:3 * k + 3].tolist()
                 pub.publish(mv)
 
     def _fault(self, reason: str, answered: int | None) -> None:

@@ -222,6 +222,9 @@ class HotPath:
         self._gen = 0
         self._next_id = 1
         self._buf = (RtRecord * self.RING_READ)()
+        # numpy's view of the buffer, made once: np.ctypeslib.as_array builds the dtype from
+        # the ctypes structure again on each call (about 0.4 ms, every drain)
+        self._buf_view = np.ctypeslib.as_array(self._buf)
         self._ids = (ctypes.c_int64 * 1024)()
         if self.lib.ibnlf_rt_start(h) != 0:
             self.lib.ibnlf_rt_destroy(h)
@@ -301,7 +304,7 @@ class HotPath:
         """The records of the samples since the last call (a structured array), and the
         retired models and trajectories freed."""
         n = int(self.lib.ibnlf_rt_drain(self.h, ctypes.addressof(self._buf), self.RING_READ))
-        out = np.ctypeslib.as_array(self._buf)[:n].copy() if n else None
+        out = self._buf_view[:n].copy() if n else None
         k = int(self.lib.ibnlf_rt_retired(self.h, ctypes.addressof(self._ids), 1024))
         for i in self._ids[:k]:
             if i > 0:

@@ -1,22 +1,25 @@
-"""~/controller_state as the controller builds it (``fill_state``), serialised by rclpy and
-read back by independent readers: rosbags' CDR deserialiser and the mcap_ros2 decoder (from
-an MCAP written by our bag writer), then by our own vectorised decoder. The labels, the
-layout (values in ``position`` only) and the stamps (to the ns) must survive each."""
+"""~/controller_state as the controller publishes it: bytes written by ``StateEncoder`` into
+copies of one template (``state_values`` of a sample), held to rosbags' serialiser byte for
+byte and to the message rclpy builds, and read back by independent readers: rclpy's and
+rosbags' CDR deserialisers and the mcap_ros2 decoder (from an MCAP written by our bag
+writer), then by our own vectorised decoder. The labels, the layout (values in ``position``
+only) and the stamps (to the ns) must survive each."""
 
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message
 from rosbags.typesys import Stores, get_typestore
 
 from ibnlf_ros.bag.msgdefs import msgdef
 from ibnlf_ros.bag.writer import BagWriter, TopicInfo
-from ibnlf_ros.nodes.controller_node import fill_state, state_message
+from ibnlf_ros.nodes.controller_node import state_values
 from ibnlf_ros.state_layout import (
     STATE_LABELS,
     STATE_TOPICS,
+    StateEncoder,
     StateLayoutError,
     columns,
     decode_state,
@@ -48,10 +51,17 @@ def expected(d, xd) -> dict:
 
 
 def published(t_ns: int, seed: int, frame: str = 'world') -> tuple[bytes, dict]:
-    m = state_message(frame)
     d, xd = diagnostics(seed)
-    fill_state(m, t_ns, d, xd)
-    return bytes(serialize_message(m)), expected(d, xd)
+    raw = StateEncoder(frame).encode([t_ns], state_values(d, xd)[None])[0].tobytes()
+    return raw, expected(d, xd)
+
+
+def rosbags_message(t_ns: int, want: dict, frame: str = 'world'):
+    return TS.types[JS](
+        header=TS.types['std_msgs/msg/Header'](stamp=TS.types['builtin_interfaces/msg/Time'](
+            sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000), frame_id=frame),
+        name=list(want), position=np.array(list(want.values())), velocity=np.zeros(0),
+        effort=np.zeros(0))
 
 
 def test_the_labels_are_the_old_topics_axis_by_axis():
@@ -63,17 +73,10 @@ def test_the_labels_are_the_old_topics_axis_by_axis():
 @pytest.mark.parametrize('t_ns', STAMPS)
 def test_rosbags_reads_the_labels_values_and_exact_stamp(t_ns):
     raw, want = published(t_ns, seed=t_ns % 97)
-    # rclpy's serialize_message leaves slack after the message (8 bytes here; a DDS sample
-    # carries the message's own length); rosbags insists on the exact size, which its own
-    # serialisation of the expected message gives
-    ref = TS.types[JS](
-        header=TS.types['std_msgs/msg/Header'](stamp=TS.types['builtin_interfaces/msg/Time'](
-            sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000), frame_id='world'),
-        name=list(want), position=np.array(list(want.values())), velocity=np.zeros(0),
-        effort=np.zeros(0))
-    size = len(TS.serialize_cdr(ref, JS))
-    assert len(raw) >= size
-    m = TS.deserialize_cdr(raw[:size], JS)
+    # the bytes are exactly rosbags' serialisation of the expected message (padding zero,
+    # nothing after the end), so any CDR reader takes them
+    assert raw == bytes(TS.serialize_cdr(rosbags_message(t_ns, want), JS))
+    m = TS.deserialize_cdr(raw, JS)
     assert m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec == t_ns
     assert m.header.frame_id == 'world'
     assert tuple(m.name) == STATE_LABELS
@@ -83,6 +86,32 @@ def test_rosbags_reads_the_labels_values_and_exact_stamp(t_ns):
     t, labels, values = decode_state(raw)
     assert t == t_ns and tuple(labels) == STATE_LABELS
     assert values.tolist() == m.position.tolist()
+
+
+@pytest.mark.parametrize('frame', ['world', 'panda_link0', '', 'bras_é'])
+def test_rclpy_reads_back_the_message_the_controller_used_to_build(frame):
+    """rclpy's own deserialiser gives the JointState that the node built and published
+    before it published bytes: the frame, the labels, the values and the stamp."""
+    from sensor_msgs.msg import JointState
+    enc = StateEncoder(frame)
+    rng = np.random.default_rng(7)
+    values = rng.standard_normal((len(STAMPS), 24))
+    values[0, 5] = np.nan                                     # the bits of any double
+    for raw, t_ns, v in zip(enc.encode(STAMPS, values), STAMPS, values):
+        m = deserialize_message(raw.tobytes(), JointState)
+        assert (m.header.stamp.sec, m.header.stamp.nanosec) == divmod(t_ns, 1_000_000_000)
+        assert m.header.frame_id == frame and list(m.name) == list(STATE_LABELS)
+        assert np.array(m.position).tobytes() == v.tobytes()
+        assert list(m.velocity) == [] and list(m.effort) == []
+
+
+def test_a_stamp_beyond_int32_seconds_is_refused_naming_it():
+    enc = StateEncoder('world')
+    with pytest.raises(ValueError, match=r'stamp 2147483648000000000 ns: its seconds do not '
+                       r'fit header.stamp.sec \(int32'):
+        enc.encode([0, 2 ** 31 * 1_000_000_000], np.zeros((2, 24)))
+    with pytest.raises(ValueError, match='stamp -2147483649000000000 ns'):
+        enc.encode([-(2 ** 31 + 1) * 1_000_000_000], np.zeros((1, 24)))
 
 
 def test_the_mcap_reader_decodes_a_bag_of_them(tmp_path: Path):
