@@ -233,7 +233,18 @@ class CompiledPath:
                      | (d_all['barrier_margin'].min(axis=1) < sup.settings.near_bound)).tolist()
         taus = recs['tau']
         publish, last = [], None
-        for i, kind in enumerate(kinds):
+        if self._quiet_batch(kinds, stamps, flags, noisy):
+            # every record a plain step whose stamp follows the last one's: what the loop
+            # below would do, a batch at once (on_state: no event, t_prev and last_state_at
+            # the last record's; after_step: nothing to report)
+            sup.t_prev, sup.last_state_at = stamps[-1], nows[-1]
+            first = node.samples + 1
+            node.samples += len(kinds)
+            k0 = -first % node.decimation            # the first record whose count publishes
+            publish = list(range(k0, len(kinds), node.decimation))
+            last = len(kinds) - 1
+            node._last_cmd = taus[last]
+        for i, kind in enumerate(kinds if last is None else ()):
             stamp, now = stamps[i], nows[i]
             self._apply_gen(gens[i], stamp)
             if kind == rt.K_BAD_STATE:
@@ -281,6 +292,23 @@ class CompiledPath:
             node._publish_states(recs['stamp_ns'][publish], _state_rows(recs, publish))
         node._ref_peak = self.peak()
         return len(recs)
+
+    def _quiet_batch(self, kinds, stamps, flags, noisy) -> bool:
+        """Whether every record of the batch is a plain step (no fault, refusal, hold or
+        thing to report) whose stamp is the last one's plus a step within resync_after, with
+        the supervisor receiving states: then on_state and after_step report nothing."""
+        sup = self.node.sup
+        if sup.stale_active or sup.t_prev is None or any(noisy) or any(kinds) \
+                or any(flags):
+            return False
+        limit = sup.settings.resync_after
+        prev = sup.t_prev
+        for t in stamps:
+            dt = (t - prev) * 1e-9
+            if not 0.0 < dt <= limit:
+                return False
+            prev = t
+        return True
 
     def _apply_gen(self, gen: int, stamp: int) -> None:
         """The first record of model ``gen``: its parameter set is in effect from here."""

@@ -1,15 +1,24 @@
 """hot_path compiled against hot_path python on the same states: the same JointState
 sequence (stamps, positions, velocities, a reference, a frozen stretch, a reset, a gain
 change, a capped gap) fed to a controller of each kind in turn; the commands, matched by the
-stamp they answer, agree to 1e-9. The python path is held to IblfController.step by
+stamp they answer, agree to 1e-9, and so do the ~/controller_state messages of every third
+sample (state_decimation 3): the compiled path's drain publishes a batch at once, the python
+path each sample as it steps. The python path is held to IblfController.step by
 test_ros_controller; the compiled path's step to it by test/integration/test_step_one.py."""
 
 import numpy as np
 import pytest
 import rosutil
 from rcl_interfaces.srv import SetParametersAtomically
+from rosutil import spin_until
+from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 from test_ros_controller import Q0, Rig, _dparam
+
+from ibnlf_ros.state_layout import STATE_LABELS
+
+DECIMATION = 3
+SAMPLES = 160
 
 pytestmark = pytest.mark.ros
 
@@ -17,14 +26,17 @@ pytestmark = pytest.mark.ros
 def run(ros, tmp_path, monkeypatch, hot_path):
     monkeypatch.setattr(rosutil, 'HOT_PATH', hot_path)
     (tmp_path / hot_path).mkdir()
-    rig = Rig(ros, tmp_path / hot_path)
+    rig = Rig(ros, tmp_path / hot_path, f'state_decimation:={DECIMATION}')
+    states = []
+    rig.ros.node.create_subscription(JointState, '/ibnlf_controller/controller_state',
+                                     states.append, 1000)
     rng = np.random.default_rng(11)
     out = {}
     try:
         rig.send_reference((0.2, 0.9, 0.8))
         freeze = rig.ros.node.create_client(SetBool, '/ibnlf_controller/freeze_adaptation')
         reset = rig.ros.node.create_client(Trigger, '/ibnlf_controller/reset_adaptation')
-        for k in range(160):
+        for k in range(SAMPLES):
             if k == 60:
                 assert rig.call(freeze, SetBool.Request(data=True)).success
             if k == 80:
@@ -38,20 +50,37 @@ def run(ros, tmp_path, monkeypatch, hot_path):
             q = Q0 + 0.02 * np.sin(0.1 * k + np.arange(3))
             dq = rng.normal(0.0, 0.3, 3)
             dt_ns = 30_000_000 if k == 140 else 1_000_000        # one capped gap
-            out[rig.t_ns + dt_ns] = rig.state(q=q, dq=dq, dt_ns=dt_ns)
+            t_ns = rig.t_ns + dt_ns                              # the state's stamp
+            out[t_ns] = rig.state(q=q, dq=dq, dt_ns=dt_ns)
+        # the compiled path's drain publishes within 10 ms of the samples
+        spin_until(rig.ros.executor, lambda: len(states) >= SAMPLES // DECIMATION, 30,
+                   f'{SAMPLES // DECIMATION} controller_state messages')
     finally:
         rig.procs.stop_all()
-    return out
+    shown = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec:
+             (tuple(m.name), np.array(m.position)) for m in list(states)}
+    return out, shown
 
 
 def test_compiled_and_python_commands_are_equal_on_the_same_states(ros, tmp_path,
                                                                    monkeypatch):
-    py = run(ros, tmp_path, monkeypatch, 'python')
-    c = run(ros, tmp_path, monkeypatch, 'compiled')
-    assert sorted(py) == sorted(c) and len(py) == 160
+    py, py_states = run(ros, tmp_path, monkeypatch, 'python')
+    c, c_states = run(ros, tmp_path, monkeypatch, 'compiled')
+    assert sorted(py) == sorted(c) and len(py) == SAMPLES
     a = np.array([py[t] for t in sorted(py)])
     b = np.array([c[t] for t in sorted(c)])
     err = np.abs(a - b) / np.maximum(1.0, np.abs(a))
     assert err.max() <= 1e-9, f'largest difference {err.max():.3g} at sample {err.argmax() // 3}'
     # the sequence exercised the law: the commands move (learning, gains), not one constant
     assert np.ptp(a, axis=0).min() > 1e-3
+    # the state of every third sample, the same samples and values on both paths
+    stamps = sorted(py)
+    want = stamps[DECIMATION - 1::DECIMATION]
+    assert sorted(py_states) == want, 'python: every third sample, stamped with its state'
+    assert sorted(c_states) == want, 'compiled: every third sample, stamped with its state'
+    for t in want:
+        assert py_states[t][0] == c_states[t][0] == STATE_LABELS
+        u, v = py_states[t][1], c_states[t][1]
+        err = np.abs(u - v) / np.maximum(1.0, np.abs(u))
+        assert err.max() <= 1e-9, (t, STATE_LABELS[int(err.argmax())], u[err.argmax()],
+                                   v[err.argmax()])
