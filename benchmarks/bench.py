@@ -757,7 +757,9 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
     (``command_gap_ms``), from their DDS source timestamps (when the controller published
     them, not when the listener took them), taken between the first answer and the plant's
     exit by ``floor_rcl listen`` (in C: an rclpy listener here took 40 % of a core, a load
-    on the 2 cores it measured; docs/performance.md)."""
+    on the 2 cores it measured; docs/performance.md). So this run, like the floors, needs
+    a C compiler and rcl's headers (the venv's wheels have them); a listener that fails is
+    an error naming its log, never a gap of zero."""
     e = Env(domain)
     dur = 3.0 if quick else 10.0
     stamps = e.tmp / 'command-stamps.txt'
@@ -781,8 +783,17 @@ def bench_realtime(quick: bool, domain: int, decimation: int = 1,
         e.stop_all()
     log = (e.tmp / 'plant.log').read_text()
     s = json.loads(log.split('plant summary: ')[-1].splitlines()[0])
-    sent = np.loadtxt(stamps, dtype=np.int64, ndmin=1) if stamps.exists() else np.zeros(0)
-    gaps = np.diff(sent) * 1e-6 if len(sent) > 1 else np.zeros(1)
+    if listener.returncode != 0 or not stamps.exists():
+        raise RuntimeError(f'the command listener (floor_rcl listen) exited with '
+                           f'{listener.returncode} and wrote {"a" if stamps.exists() else "no"} '
+                           f'file; expected 0 and {stamps}; its log: '
+                           f'{listener.log_path.read_text()[-2000:]}')
+    sent = np.loadtxt(stamps, dtype=np.int64, ndmin=1)
+    if len(sent) < 2:
+        raise RuntimeError(f'the command listener saw {len(sent)} answering commands in a '
+                           f'{dur:g} s realtime run; expected about {int(dur * 1000)} '
+                           f'(controller log: {e.tmp / "controller.log"})')
+    gaps = np.diff(sent) * 1e-6
     return {'duration_s': dur, 'late_or_missing_percent': s['late_or_missing_percent'],
             'late': s['late'], 'missing': s['missing'], 'steps': s['steps'],
             'stale_answers': s['stale_answers'],

@@ -126,16 +126,24 @@ static int listen_main(const char *path)
         return 1;
     printf("floor_rcl listen: ready\n");
     fflush(stdout);
-    while (!stop_asked) {
-        CHECK(rcl_wait_set_clear(&ws));
-        CHECK(rcl_wait_set_add_subscription(&ws, &sub, NULL));
+    int failed = 0;                           /* an error ends the wait; what came is kept */
+    while (!stop_asked && !failed) {
+        if (rcl_wait_set_clear(&ws) != RCL_RET_OK ||
+            rcl_wait_set_add_subscription(&ws, &sub, NULL) != RCL_RET_OK) {
+            fprintf(stderr, "floor_rcl listen: wait set: %s\n", rcl_get_error_string().str);
+            failed = 1;
+            break;
+        }
         rcl_ret_t r = rcl_wait(&ws, 100000000LL);
         if (r == RCL_RET_TIMEOUT) {
             rcl_reset_error();
             continue;
         }
-        if (r != RCL_RET_OK)
+        if (r != RCL_RET_OK) {
+            fprintf(stderr, "floor_rcl listen: rcl_wait: %s\n", rcl_get_error_string().str);
+            failed = 1;
             break;
+        }
         rmw_message_info_t info;
         while (rcl_take(&sub, &m, &info, NULL) == RCL_RET_OK) {
             if (m.layout.dim.size == 0 || m.layout.dim.data[0].label.data == NULL ||
@@ -143,8 +151,11 @@ static int listen_main(const char *path)
                 continue;
             if (n == cap) {
                 long long *more = realloc(ts, 2 * cap * sizeof *ts);
-                if (more == NULL)
+                if (more == NULL) {
+                    fprintf(stderr, "floor_rcl listen: out of memory at %zu stamps\n", n);
+                    failed = 1;
                     break;
+                }
                 ts = more;
                 cap *= 2;
             }
@@ -166,7 +177,7 @@ static int listen_main(const char *path)
     (void)rcl_node_fini(&node);
     (void)rcl_shutdown(&ctx);
     (void)rcl_context_fini(&ctx);
-    return 0;
+    return failed;
 }
 
 int main(int argc, char **argv)

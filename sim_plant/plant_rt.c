@@ -674,9 +674,7 @@ Plant *ibnlf_plant_create(void *node, void *context, const PlantSpec *spec,
         return NULL;
     }
     /* every page faulted in now, not on first touch in the 1 kHz thread (as hotpath_rt.c) */
-    for (size_t o = 0; o < sizeof *p; o += 4096)
-        ((volatile char *)p)[o] = 0;
-    ((volatile char *)p)[sizeof *p - 1] = 0;       /* the last page, wherever it starts */
+    touch_pages(p, sizeof *p);
     p->node = node;
     p->context = context;
     p->spec = *spec;

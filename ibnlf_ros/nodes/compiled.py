@@ -14,8 +14,11 @@ keeps its parameters, lifecycle, validation, references, services and diagnostic
   the same ``Supervisor`` the python path uses (``on_state`` with the same stamps and steady
   times, ``after_step`` with the same diagnostics, ``stale`` and ``fault``), so the counts
   and reports are the python path's; the state topics go out through the node's
-  ``_publish_states``, the batch's at once; ~/parameters_in_effect is stamped with the
-  first sample that used the set. Records the ring had no room for are counted
+  ``_publish_states``, the batch's at once after its reports (so a report or a
+  ~/parameters_in_effect of a batch can go out before the state messages of its earlier
+  samples: readers go by stamps, and DDS orders nothing across topics); a batch of plain
+  steps is taken without a loop over its records; ~/parameters_in_effect is stamped with
+  the first sample that used the set. Records the ring had no room for are counted
   (``dropped_records`` in /diagnostics).
 """
 
@@ -243,7 +246,7 @@ class CompiledPath:
             k0 = -first % node.decimation            # the first record whose count publishes
             publish = list(range(k0, len(kinds), node.decimation))
             last = len(kinds) - 1
-            node._last_cmd = taus[last]
+            node._last_cmd = taus[last]               # (copied below)
         for i, kind in enumerate(kinds if last is None else ()):
             stamp, now = stamps[i], nows[i]
             self._apply_gen(gens[i], stamp)
@@ -275,7 +278,7 @@ class CompiledPath:
                 self._hold_peak = np.abs(x)
                 node._ref_peak = self.peak()
                 node._report(Event(WARN, f'no reference yet: holding x = {x.tolist()}'))
-            node._last_cmd = taus[i]          # a row of this batch's own copy of the records
+            node._last_cmd = taus[i]                  # a view, copied once after the loop
             node.samples += 1
             last = i
             if noisy[i]:
@@ -284,6 +287,8 @@ class CompiledPath:
                     node._report(e)
             if node.samples % node.decimation == 0:
                 publish.append(i)
+        if np.may_share_memory(node._last_cmd, recs):
+            node._last_cmd = node._last_cmd.copy()     # not a view that keeps the batch alive
         if last is not None:
             r = recs[last]
             node._x_last = r['d']['x'].copy()

@@ -852,9 +852,7 @@ Rt *ibnlf_rt_create(void *node, void *context, const char *const *names, i64 njo
      * (RING x 760 bytes, 6 MB) was first touched as it filled, 8 s into the run: first-touch
      * page faults in the 1 kHz thread, and 3 MB of RSS that appeared in whatever phase the
      * ring first wrapped in (the blackout's reference phase, performance.md) */
-    for (size_t o = 0; o < sizeof *rt; o += 4096)
-        ((volatile char *)rt)[o] = 0;
-    ((volatile char *)rt)[sizeof *rt - 1] = 0;       /* the last page, wherever it starts */
+    touch_pages(rt, sizeof *rt);
     rt->node = node;
     rt->context = context;
     rt->njoints = (int)njoints;

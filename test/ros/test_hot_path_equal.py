@@ -28,11 +28,14 @@ def run(ros, tmp_path, monkeypatch, hot_path):
     (tmp_path / hot_path).mkdir()
     rig = Rig(ros, tmp_path / hot_path, f'state_decimation:={DECIMATION}')
     states = []
-    rig.ros.node.create_subscription(JointState, '/ibnlf_controller/controller_state',
-                                     states.append, 1000)
+    sub = rig.ros.node.create_subscription(JointState, '/ibnlf_controller/controller_state',
+                                           states.append, 1000)
     rng = np.random.default_rng(11)
     out = {}
     try:
+        # matched before the first state: the state topic is volatile
+        spin_until(rig.ros.executor, lambda: sub.get_publisher_count() > 0, 30,
+                   'the controller_state publisher')
         rig.send_reference((0.2, 0.9, 0.8))
         freeze = rig.ros.node.create_client(SetBool, '/ibnlf_controller/freeze_adaptation')
         reset = rig.ros.node.create_client(Trigger, '/ibnlf_controller/reset_adaptation')

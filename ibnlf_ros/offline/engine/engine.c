@@ -177,6 +177,18 @@ static inline double pmin(double a, double b) { return b < a ? b : a; }
 
 static inline double sgn(double v) { return v > 0.0 ? 1.0 : (v < 0.0 ? -1.0 : 0.0); }
 
+/* Fault in every page of a fresh allocation (calloc maps its pages on first touch): the
+ * compiled 1 kHz paths (hotpath_rt.c, plant_rt.c, which include this file) call it at
+ * creation, so that no first-touch page fault lands in their thread and the RSS is there
+ * from the start (docs/performance.md) */
+static inline void touch_pages(void *mem, size_t size)
+{
+    for (size_t o = 0; o < size; o += 4096)
+        ((volatile char *)mem)[o] = 0;
+    if (size > 0)
+        ((volatile char *)mem)[size - 1] = 0;     /* the last page, wherever it starts */
+}
+
 static inline double f_of(double u, double kc)
 {
     double au = fabs(u);
