@@ -117,7 +117,11 @@ class ParameterSets:
 
 class Trail:
     """The last ``size`` end-effector positions shown (one per shown sample), each kept with
-    its JSON text, so that a scene costs a join, not a serialisation of the whole trail."""
+    its JSON text, so that a scene costs a join, not a serialisation of the whole trail. A
+    sample older than the newest by up to ``RESTART_NS`` is skipped (two topics of one
+    controller can arrive out of order); one older by more is a new run: a new trail."""
+
+    RESTART_NS = 100_000_000          # 0.1 s, above any reordering at display rate
 
     def __init__(self, size: int) -> None:
         if not (isinstance(size, int) and size >= 2):
@@ -130,7 +134,7 @@ class Trail:
         if not all(math.isfinite(v) for v in p):
             return
         if self.points and self.points[-1][0] >= stamp_ns:
-            if self.points[-1][0] > stamp_ns:     # time went back: a new run, a new trail
+            if self.points[-1][0] - stamp_ns > self.RESTART_NS:   # a new run, a new trail
                 self.points.clear()
                 self.texts.clear()
             else:

@@ -60,13 +60,16 @@ def test_bounds_are_the_box_about_its_centre():
 
 
 def test_the_trail_keeps_its_last_points_and_restarts_when_time_goes_back():
+    ms = 1_000_000
     t = C.Trail(3)
     for k in range(5):
-        t.add(k, (k, 0, 0))
-    t.add(4, (9, 9, 9))                  # the same sample again: kept once
+        t.add(10_000 * ms + k * ms, (k, 0, 0))
+    t.add(10_004 * ms, (9, 9, 9))         # the same sample again: kept once
     assert [p[0] for _, p in t.points] == [2.0, 3.0, 4.0]
-    t.add(1, (7, 0, 0))                  # a new run
-    assert list(t.points) == [(1, (7.0, 0.0, 0.0))]
+    t.add(10_001 * ms, (8, 0, 0))         # an older sample of this run (another topic's,
+    assert [p[0] for _, p in t.points] == [2.0, 3.0, 4.0]      # late): skipped
+    t.add(10_004 * ms - C.Trail.RESTART_NS - 1, (7, 0, 0))    # more than 0.1 s back: a new run
+    assert list(t.points) == [(10_004 * ms - C.Trail.RESTART_NS - 1, (7.0, 0.0, 0.0))]
     with pytest.raises(ValueError, match='at least 2 points, got 1'):
         C.Trail(1)
 
