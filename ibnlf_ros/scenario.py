@@ -23,6 +23,7 @@ import yaml
 from .core.controller import ControllerParams
 from .core.errors import ScenarioError
 from .core.reference import check_inside, make_reference
+from .params import yamlfile
 from .params.controller import (
     CONTROLLER_NODE,
     CONTROLLER_SCHEMA,
@@ -115,7 +116,7 @@ class Scenario:
 def load_scenario(name_or_path: str, duration: float | None = None) -> Scenario:
     path = resolve_scenario(name_or_path)
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = yamlfile.load(path.read_text())
     except yaml.YAMLError as exc:
         raise ScenarioError(f'{path}: not valid YAML: {exc}') from exc
     if not isinstance(doc, Mapping):

@@ -63,6 +63,7 @@ from ..core.errors import ReferenceError_
 from ..core.reference import PointTrajectory, ReferenceManager
 from ..core.supervisor import Supervisor, SupervisorSettings
 from ..core.weights import WeightsFileError, load_into, read_weights
+from ..params import yamlfile
 from ..params.controller import (
     CONTROLLER_NODE,
     CONTROLLER_SCHEMA,
@@ -239,7 +240,7 @@ def overrides_from_file(path) -> dict:
     """Controller parameters of a ROS params file (``/**`` then ``ibnlf_controller``)."""
     p = Path(path)
     try:
-        doc = yaml.safe_load(p.read_text())
+        doc = yamlfile.load(p.read_text())
     except OSError as exc:
         raise ReplayError(f'--params {p}: cannot read it ({exc.strerror or exc})') from None
     except yaml.YAMLError as exc:
@@ -274,7 +275,7 @@ def parse_set(text: str) -> tuple[str, object]:
         raise ReplayError(f'--set {text!r}: unknown parameter {name!r}; expected one of the '
                           f'{CONTROLLER_NODE} parameters (e.g. kc, kz, kw, gamma)')
     try:
-        return name, yaml.safe_load(value)
+        return name, yamlfile.load(value)
     except yaml.YAMLError as exc:
         raise ReplayError(f'--set {text!r}: the value is not valid YAML ({exc})') from None
 

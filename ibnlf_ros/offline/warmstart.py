@@ -38,11 +38,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from ibnlf_ros.core.weights import read_weights, write_weights
 from ibnlf_ros.scenario import Scenario, load_scenario
 
+from ..params import yamlfile
 from .references import KINDS, _Stacked, _start_on, suite
 from .simulate import scenario_weights_identity, simulate_batch
 
@@ -189,7 +189,7 @@ def with_settings(sc: Scenario, settings) -> Scenario:
         key, sep, value = item.partition('=')
         if not sep or not key.strip():
             raise ValueError(f'--set takes KEY=VALUE (a controller parameter), got {item!r}')
-        over[key.strip()] = yaml.safe_load(value)
+        over[key.strip()] = yamlfile.load(value)
     if not over:
         return sc
     out = dataclasses.replace(sc, controller=dict(sc.controller, **over))

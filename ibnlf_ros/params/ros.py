@@ -29,6 +29,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..core.errors import ParameterError
+from . import yamlfile
 from .spec import ParamSpec, coerce, validate
 
 __all__ = ['declare_schema', 'read_schema', 'python_value', 'install_validator',
@@ -225,7 +226,7 @@ def check_params_files(args: Sequence[str] | None) -> None:
     reasons = []
     for f in files:
         try:
-            doc = yaml.safe_load(Path(f).read_text())
+            doc = yamlfile.load(Path(f).read_text())
         except (OSError, yaml.YAMLError):
             continue
         if not isinstance(doc, Mapping):

@@ -214,3 +214,33 @@ def test_params_file_mixing_integers_and_decimals_is_named_before_rcl_reads_it(t
     # it is what rcl refuses, with a line number only
     with pytest.raises(Exception, match='Sequence should be of same type'):
         rclpy.init(context=rclpy.Context(), args=['--ros-args', '--params-file', str(mixed)])
+
+
+def test_numbers_in_scientific_notation_are_read_as_rcl_reads_them(tmp_path):
+    """The offline loader (params.yamlfile, for scenarios, --set and replay's --params) reads
+    a params file's numbers as rcl's own parser does, held to rcl here: 1e-4 is a double to
+    ``ros2 run --params-file`` (strtod), while PyYAML's safe loader gives the string
+    '1e-4'."""
+    from ibnlf_ros.params import yamlfile
+    body = ('a: 1e-4\nb: 5E3\nc: 1.5e5\nd: -2e+3\ne: [1e-4, 2.5e-4, 1.0e-5]\nf: 3\n'
+            'g: "1e-4"\nh: 0.25\ni: [1, 2]\n')
+    f = tmp_path / 'sci.yaml'
+    f.write_text(_file(body))
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, args=['--ros-args', '--params-file', str(f)],
+               domain_id=int(os.environ.get('ROS_DOMAIN_ID', new_domain())))
+    try:
+        node = Node(CONTROLLER_NODE, context=ctx,
+                    automatically_declare_parameters_from_overrides=True)
+        rcl = {p.name: p.value for p in node.get_parameters(list('abcdefghi'))}
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    mine = yamlfile.load(f.read_text())[CONTROLLER_NODE]['ros__parameters']
+    for name, value in rcl.items():
+        want = list(value) if not isinstance(value, (str, int, float)) else value
+        got = mine[name]
+        assert got == want, name
+        kinds = [type(v) for v in got] if isinstance(got, list) else type(got)
+        assert kinds == ([type(v) for v in want] if isinstance(want, list) else type(want)), name
+    assert isinstance(mine['a'], float) and mine['g'] == '1e-4'
