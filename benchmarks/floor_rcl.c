@@ -94,22 +94,40 @@ static int take_all(rcl_subscription_t *sub, void *msg)
     return n;
 }
 
-/* floor_rcl listen FILE (the header) */
-static int listen_main(const char *path)
+/* every mode's start: DDS on loopback unless told otherwise, SIGINT/SIGTERM ask to stop,
+ * rcl initialised and one node named `name` */
+static int open_node(const char *name, rcl_context_t *ctx, rcl_node_t *node)
 {
     if (getenv("ROS_AUTOMATIC_DISCOVERY_RANGE") == NULL)
         setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST", 1);
     signal(SIGINT, on_signal);
     signal(SIGTERM, on_signal);
+    rcl_init_options_t io = rcl_get_zero_initialized_init_options();
+    CHECK(rcl_init_options_init(&io, rcl_get_default_allocator()));
+    *ctx = rcl_get_zero_initialized_context();
+    CHECK(rcl_init(0, NULL, &io, ctx));
+    *node = rcl_get_zero_initialized_node();
+    rcl_node_options_t no = rcl_node_get_default_options();
+    CHECK(rcl_node_init(node, name, "", ctx, &no));
+    return 0;
+}
+
+static void close_node(rcl_context_t *ctx, rcl_node_t *node)
+{
+    (void)rcl_node_fini(node);
+    (void)rcl_shutdown(ctx);
+    (void)rcl_context_fini(ctx);
+}
+
+/* floor_rcl listen FILE (the header) */
+static int listen_main(const char *path)
+{
     const char *pong = getenv("FLOOR_RCL_PONG") ? getenv("FLOOR_RCL_PONG") : "/bench/pong";
     rcl_allocator_t alloc = rcl_get_default_allocator();
-    rcl_init_options_t io = rcl_get_zero_initialized_init_options();
-    CHECK(rcl_init_options_init(&io, alloc));
-    rcl_context_t ctx = rcl_get_zero_initialized_context();
-    CHECK(rcl_init(0, NULL, &io, &ctx));
-    rcl_node_t node = rcl_get_zero_initialized_node();
-    rcl_node_options_t no = rcl_node_get_default_options();
-    CHECK(rcl_node_init(&node, "bench_listener", "", &ctx, &no));
+    rcl_context_t ctx;
+    rcl_node_t node;
+    if (open_node("bench_listener", &ctx, &node) != 0)
+        return 1;
     rcl_subscription_t sub = rcl_get_zero_initialized_subscription();
     rcl_subscription_options_t so = rcl_subscription_get_default_options();
     so.qos.depth = 1000;                      /* the rclpy listener's depth */
@@ -174,9 +192,7 @@ static int listen_main(const char *path)
     std_msgs__msg__Float64MultiArray__fini(&m);
     (void)rcl_wait_set_fini(&ws);
     (void)rcl_subscription_fini(&sub, &node);
-    (void)rcl_node_fini(&node);
-    (void)rcl_shutdown(&ctx);
-    (void)rcl_context_fini(&ctx);
+    close_node(&ctx, &node);
     return failed;
 }
 
@@ -194,20 +210,11 @@ int main(int argc, char **argv)
         return listen_main(argv[2]);
     int plant = strcmp(argv[1], "plant") == 0;
     double seconds = plant ? atof(argv[2]) : 0.0;
-    if (getenv("ROS_AUTOMATIC_DISCOVERY_RANGE") == NULL)
-        setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST", 1);
-    signal(SIGINT, on_signal);
-    signal(SIGTERM, on_signal);
-
     rcl_allocator_t alloc = rcl_get_default_allocator();
-    rcl_init_options_t io = rcl_get_zero_initialized_init_options();
-    CHECK(rcl_init_options_init(&io, alloc));
-    rcl_context_t ctx = rcl_get_zero_initialized_context();
-    CHECK(rcl_init(0, NULL, &io, &ctx));
-    rcl_node_t node = rcl_get_zero_initialized_node();
-    rcl_node_options_t no = rcl_node_get_default_options();
-    CHECK(rcl_node_init(&node, plant ? "bench_floor_rcl_plant" : "bench_floor_rcl_echo", "",
-                        &ctx, &no));
+    rcl_context_t ctx;
+    rcl_node_t node;
+    if (open_node(plant ? "bench_floor_rcl_plant" : "bench_floor_rcl_echo", &ctx, &node) != 0)
+        return 1;
 
     const rosidl_message_type_support_t *js =
         ROSIDL_GET_MSG_TYPE_SUPPORT(sensor_msgs, msg, JointState);
@@ -362,8 +369,6 @@ int main(int argc, char **argv)
     (void)rcl_wait_set_fini(&ws);
     (void)rcl_subscription_fini(&sub, &node);
     (void)rcl_publisher_fini(&pub, &node);
-    (void)rcl_node_fini(&node);
-    (void)rcl_shutdown(&ctx);
-    (void)rcl_context_fini(&ctx);
+    close_node(&ctx, &node);
     return 0;
 }
