@@ -36,6 +36,8 @@ ibnlf_controller:
     max_adaptation_dt: 0.01
     # When the adaptation (22)-(23) of W_hat and p_hat stops (the freeze form of anti-windup): limits, while the effort limits shorten tracking or the box is violated (the paper's law wherever no limit binds); brakes, also while any safety brake acts (the box brake or wall, the keep-out wall, the spin brake), so W_hat does not wind up against them (general: docs/safety.md). Law iblf only: the other laws have no brakes
     adaptation_freeze: 'limits'
+    # No adaptation (22)-(23) either while the tracking error ||z|| = ||x - x_d|| is at least this: what a large transient (a start far from the reference, a load the limits cannot hold) would teach W_hat is not the arm (general: docs/safety.md). 0: adapt at any error. Law iblf only [m]
+    adaptation_max_error: 0.0
     nn:
       # Number of RBF nodes l (read-only)
       nodes: 512
@@ -53,7 +55,7 @@ ibnlf_controller:
       grid_inputs: [0, 1, 2]
       # Seed of the random and halton layouts (read-only)
       seed: 0
-      # What S(Z) is: rbf, the paper's Gaussian RBF network (the nn.nodes .. nn.seed above); structured, a lattice over the position times the factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below); regressor, regressor_axes, regressor_shared: the RRP arm's rigid-body regressor, whose ideal weights are constants of the arm (numpy only; the nn.velocity_scale .. nn.factor_limit below) (read-only)
+      # What S(Z) is: rbf, the paper's Gaussian RBF network (the nn.nodes .. nn.seed above); structured, a lattice over the position times the factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below); regressor, regressor_axes, regressor_shared: the RRP arm's rigid-body regressor, whose ideal weights are constants of the arm (the nn.velocity_scale .. nn.factor_limit below; regressor_shared, general's, also compiled, the other two numpy only) (read-only)
       basis: 'rbf'
       # structured: lattice nodes per position axis (x1, x2, x3) (read-only)
       lattice: [3, 9, 9]

@@ -1,11 +1,12 @@
-# Scenario "general": the paper's task (35)-(36) with a basis that covers the arm, not one circle
-# (issue 18). The NN is the structured lattice of docs/derivations.md (D4): normalised Gaussians
-# on a 3 x 11 x 11 lattice over the box, each times the factors [1, dalpha, dx alpha^T, dx,
-# tanh(dq)] that the task-space dynamics M_x dalpha + C_x alpha + G_x + F_x are linear in, so
-# what is learned at a position holds for any speed and direction there. Gamma, the factor
-# limit and v_s were chosen on the seed-0 draws of ibnlf_ros/offline/references.py (the
-# learning table reports other seeds) and on the paper's start (docs/scenarios.md);
-# kz, kw, the plant and the reference are the paper's, as in tuned.yaml.
+# Scenario "general": the paper's task (35)-(36) with a network whose weights are the arm's
+# (issue 18). The NN is the RRP arm's rigid-body regressor with one parameter vector for the
+# three axes (nn.basis regressor_shared, docs/derivations.md (R1)-(R3)): task-space forces that
+# are linear in the tip mass, gravity, the joint inertias and the joints' viscous and Coulomb
+# friction, so what one reference teaches holds on another (a warm start halves the start of
+# every other reference of the suite). Gamma, sigma, a_s, the factor clip and v_s were chosen
+# on the seed-1 warm-start pairs of ibnlf_ros/offline/references.py and checked on seed 2, which
+# chose nothing (docs/scenarios.md); kz, kw, the plant and the reference are the paper's, as in
+# tuned.yaml. The lattice design that was "general" until 2026-12-25 is general-lattice.yaml.
 /**:
   ros__parameters:
     scenario: 'general'
@@ -15,27 +16,25 @@ ibnlf_controller:
     kc: [0.25, 1.3, 1.3]                # constraint half-widths [m], (36)
     kz: [5.0, 5.0, 5.0]                 # kappa_z1..3 = 5 (section 4)
     kw: [100.0, 10.0, 10.0]             # K_w = diag(100, 10, 10) (section 4)
-    gamma: [20000.0, 20000.0, 20000.0]  # general: the factors are O(1) and S sums to <= |v|
-    sigma: [1.0e-5, 1.0e-5, 1.0e-5]     # as tuned; with this Gamma the leakage time is 5 s
+    gamma: [300.0, 300.0, 300.0]        # one Gamma for the shared theta (R3); 11 weights
+    sigma: [3.0e-4, 3.0e-4, 3.0e-4]     # leakage: Gamma sigma = 0.09 /s (docs/scenarios.md)
     sigma_p: [0.1, 0.1, 0.1]            # docs/spec.md: not given by the paper
     delta: [0.1, 0.1, 0.1]              # docs/spec.md: not given by the paper [m/s]
     p_hat_initial: [0.1, 0.1, 0.1]      # docs/spec.md: p_hat(0) > 0 required by (23), value not given
     weight_initial: 0.0                 # W_hat(0) = 0 (section 4)
     effort_limit: [1000.0, 1000.0, 1000.0]  # docs/spec.md: the paper has no limit; nothing clips
-    # general: no adaptation while a safety brake acts either (not only while the limits bind):
-    # Gamma = 2e4 on O(1) factors otherwise winds W up against the brakes and 7 of 3000 runs of
-    # the safety study at limits of 100 left the box; with it 0 (docs/safety.md)
+    # no adaptation while a safety brake acts (not only while the limits bind), nor while the
+    # tracking error is 0.1 m or more: what a far start or a load the limits cannot hold
+    # would teach theta is not the arm, and 9 of 200 runs of the safety study at limits of 100
+    # left the box without the second (docs/safety.md)
     adaptation_freeze: 'brakes'
+    adaptation_max_error: 0.1           # [m]
     nn:
-      basis: 'structured'               # general: the structured lattice basis (issue 18)
-      lattice: [3, 11, 11]              # lattice nodes over x1, x2, x3: 363 nodes x 19 = 6897
-      lattice_low: [-0.25, -1.3, -1.3]  # the box (36)
-      lattice_high: [0.25, 1.3, 1.3]
-      lattice_width: 1.0                # Gaussian std = one lattice spacing
-      velocity_scale: 3.0               # v_s [m/s]: pi^2 / v_s^2 = 1.1 on (35), below the limit
-      acceleration_scale: 10.0          # a_s [m/s^2]
+      basis: 'regressor_shared'         # the rigid-body regressor, one theta (R3)
+      velocity_scale: 1.0               # v_s [m/s, rad/s]: about the joints' speeds
+      acceleration_scale: 3.0           # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
-      factor_limit: 3.0                 # clip factors: bounded S in the start transient
+      factor_limit: 10.0                # clip factors: bounded S near the keep-out cylinder
 plant:
   ros__parameters:
     masses: [1.0, 0.85, 1.0]            # m1, m2, m3 [kg] (docs/derivations.md)

@@ -144,6 +144,8 @@ class ControllerParams:
     # when (22)-(23) stop: 'limits', while tracking is shortened or the box is violated (the
     # paper's law wherever no limit binds); 'brakes', also while any brake acts (ADAPTATION_FREEZE)
     adaptation_freeze: str = 'limits'
+    # no adaptation either while the tracking error ||z|| is at least this [m]; 0: off
+    adaptation_max_error: float = 0.0
     nn: RBFParams = field(default_factory=RBFParams)
     box_center: np.ndarray = field(default_factory=lambda: np.zeros(3))  # c [m]
     # the null space of a redundant arm (n > 3 joints); unused for n = 3
@@ -182,6 +184,10 @@ class ControllerParams:
                                  f'{self.max_adaptation_dt!r}')
         if not isinstance(self.nn, RBFParams):
             raise ParameterError(f'nn must be RBFParams, got {type(self.nn).__name__}')
+        v = self.adaptation_max_error
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+            raise ParameterError(f'adaptation_max_error must be a finite number >= 0 [m], '
+                                 f'got {v!r}')
         if not (isinstance(self.adaptation_freeze, str)
                 and self.adaptation_freeze in ADAPTATION_FREEZE):
             raise ParameterError(f'adaptation_freeze must be one of '
@@ -337,6 +343,7 @@ class IblfController:
             self._keep_out = self._spin = None
         self._lim_list = params.effort_limit.tolist()
         self._freeze_brakes = params.adaptation_freeze == 'brakes'
+        self._max_error = float(params.adaptation_max_error)
 
     def set_params(self, params: ControllerParams) -> None:
         """Swap gains at the next sample, keeping the learned weights when the NN is the same."""
@@ -531,6 +538,8 @@ class IblfController:
         # pending derivatives of (22)-(23); none while saturated (anti-windup), violated or
         # frozen, and with adaptation_freeze 'brakes' none while a brake acts
         stop = (saturated | braking) if self._freeze_brakes else saturated
+        if self._max_error > 0.0:       # ... and none while ||z|| >= adaptation_max_error
+            stop = stop | (np.sqrt(np.sum(z * z, axis=-1)) >= self._max_error)
         if self.batch == 1:             # one robot: the same on floats
             active = np.array([not (self.frozen or stop[0] or violation[0])])
             st.dp = np.array([[o * t - sp * ph for o, t, sp, ph in zip(                 # (23)

@@ -48,7 +48,8 @@ def choose(values: dict) -> tuple[str, str]:
     if asked == 'python':
         return 'python', 'hot_path python'
     why = _unsupported(values['robot'], values['law'], SimpleNamespace(
-        box_center=np.asarray(values['box_center'], dtype=float)))
+        box_center=np.asarray(values['box_center'], dtype=float),
+        nn=SimpleNamespace(basis=values['nn.basis'])))
     if why is None:
         try:
             rt.library()

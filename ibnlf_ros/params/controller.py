@@ -77,6 +77,11 @@ CONTROLLER_SCHEMA = (
        'also while any safety brake acts (the box brake or wall, the keep-out wall, the spin '
        'brake), so W_hat does not wind up against them (general: docs/safety.md). Law iblf '
        'only: the other laws have no brakes', choices=ADAPTATION_FREEZE),
+    _P('adaptation_max_error', 'double', 0.0, 'No adaptation (22)-(23) either while the '
+       'tracking error ||z|| = ||x - x_d|| is at least this: what a large transient (a start '
+       'far from the reference, a load the limits cannot hold) would teach W_hat is not the '
+       'arm (general: docs/safety.md). 0: adapt at any error. Law iblf only', 'm', min=0.0,
+       max=1e6),
     _P('nn.nodes', 'int', 512, 'Number of RBF nodes l', read_only=True, min=1, max=100000),
     _P('nn.centers', 'string', 'literal', 'RBF centre layout', read_only=True, choices=LAYOUTS),
     _P('nn.width', 'double', 25.0, 'RBF width eta^2', read_only=True, min=1e-9, max=1e12),
@@ -99,8 +104,8 @@ CONTROLLER_SCHEMA = (
        'factors [1, dalpha, dx alpha^T, dx, tanh(dq / eps_f)] that the task-space dynamics '
        'are linear in (docs/derivations.md; the nn.lattice .. nn.friction_width below); '
        'regressor, regressor_axes, regressor_shared: the RRP arm\'s rigid-body regressor, whose '
-       'ideal weights are constants of the arm (numpy only; the nn.velocity_scale .. '
-       'nn.factor_limit below)',
+       'ideal weights are constants of the arm (the nn.velocity_scale .. nn.factor_limit '
+       'below; regressor_shared, general\'s, also compiled, the other two numpy only)',
        read_only=True, choices=BASES),
     _P('nn.lattice', 'int_array', [3, 9, 9], 'structured: lattice nodes per position axis '
        '(x1, x2, x3)', read_only=True, length=3, min=1, max=1000),
@@ -240,7 +245,8 @@ def controller_params_from(values: Mapping[str, object], kinematics=None) -> Con
         nullspace_damping=float(v['nullspace_damping']), posture=posture,
         p_hat_initial=v['p_hat_initial'], weight_initial=float(v['weight_initial']),
         max_adaptation_dt=float(v['max_adaptation_dt']), safety_mass=float(v['safety_mass']),
-        adaptation_freeze=v['adaptation_freeze'], nn=nn)
+        adaptation_freeze=v['adaptation_freeze'],
+        adaptation_max_error=float(v['adaptation_max_error']), nn=nn)
 
 
 def joint_names_from(values: Mapping[str, object], kinematics) -> list:

@@ -89,26 +89,55 @@ def general():
     return load_scenario('general')
 
 
-def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
-    """The structured basis (nn.basis structured): the paper's start is far from the
-    reference, so the start transient saturates (the allocation acts) while W learns."""
+@pytest.fixture(scope='module')
+def lattice():
+    from ibnlf_ros.scenario import load_scenario
+    return load_scenario('general-lattice')
+
+
+def test_lattice_one_robot_from_the_paper_start_matches_the_numpy_path(lattice):
+    """The structured basis (nn.basis structured, general-lattice): the paper's start is far
+    from the reference, so the start transient saturates (the allocation acts) while W
+    learns."""
     from ibnlf_ros.offline.simulate import choose_engine
-    assert choose_engine(general)[0] == 'c'                 # auto picks the compiled engine
-    sc = general.with_duration(0.6)
+    assert choose_engine(lattice)[0] == 'c'                 # auto picks the compiled engine
+    sc = lattice.with_duration(0.6)
     a, b = simulate(sc), simulate(sc, engine='c')
     assert np.count_nonzero(a['saturated']) > 10 and np.max(a['weight_norms']) > 1.0
     agree(a, b)
 
 
-def test_general_batch_from_random_starts_matches_the_numpy_path(general):
+def test_lattice_batch_from_random_starts_matches_the_numpy_path(lattice):
     """20 robots (two threads) on the numpy path's batched basis (``direct``)."""
-    batch_agrees(general.with_duration(0.2), seed=5, track=3)
+    batch_agrees(lattice.with_duration(0.2), seed=5, track=3)
 
 
-def test_general_under_limits_and_noise_matches_the_numpy_path(general):
+def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
+    """The regressor basis with one theta (nn.basis regressor_shared, general): from the
+    paper's start the tracking error is above adaptation_max_error for the first 0.3 s (no
+    adaptation), then theta learns; the numpy path's one robot takes RegressorBasis._one."""
+    from ibnlf_ros.offline.simulate import choose_engine
+    assert general.controller_params.nn.basis == 'regressor_shared'
+    assert choose_engine(general)[0] == 'c'                 # auto picks the compiled engine
+    sc = general.with_duration(1.0)
+    a, b = simulate(sc), simulate(sc, engine='c')
+    far = np.linalg.norm(a['z'], axis=-1) >= general.controller_params.adaptation_max_error
+    assert far[:100].all() and not far[-100:].any()          # the freeze acted, then not
+    assert a['weight_norms'][100, 0] == 0.0 and a['weight_norms'][-1, 0] > 1.0
+    agree(a, b)
+
+
+def test_general_batch_from_random_starts_matches_the_numpy_path(general):
+    """20 robots (two threads) on the numpy path's batched regressor (``np.linalg``)."""
+    batch_agrees(general.with_duration(0.3), seed=5, track=3)
+
+
+@pytest.mark.parametrize('name', ['general', 'general-lattice'])
+def test_general_under_limits_and_noise_matches_the_numpy_path(name, general, lattice):
     """Limits of 30 and measurement noise (the Coulomb factors tanh(dq / eps_f) see the
     noisy joint velocities), with step disturbances that push some runs out of the box."""
-    sc = with_limits(general, 30.0, (1e-4, 1e-3), 0.4, seed=3)
+    sc = with_limits({'general': general, 'general-lattice': lattice}[name], 30.0,
+                     (1e-4, 1e-3), 0.4, seed=3)
     draws = draw_feasible(sc.with_duration(1.0), 3, seed=3)
     d = 10.0 * draws['d']
     args = (sc, draws['q0'], np.zeros_like(draws['q0']), draws['payload'])
@@ -119,15 +148,15 @@ def test_general_under_limits_and_noise_matches_the_numpy_path(general):
     agree(a, b)
 
 
-@pytest.mark.parametrize('name', ['tuned', 'general'])
+@pytest.mark.parametrize('name', ['tuned', 'general-lattice'])
 def test_adaptation_freeze_brakes_matches_the_numpy_path_where_the_brakes_act(
-        name, tuned, general):
+        name, tuned, lattice):
     """adaptation_freeze brakes (IblfParams.freeze_on_brake) in the safety study's setting:
     limits of 100, noise, the promised disturbances, from rest. The brakes act where no limit
     binds, so the weights differ from those of adaptation_freeze limits (the option acted:
     numpy against numpy), and the C engine equals the numpy path to 1e-9 (the RBF network of
-    tuned, the structured basis of general)."""
-    base = {'tuned': tuned, 'general': general}[name]
+    tuned, the structured basis of general-lattice)."""
+    base = {'tuned': tuned, 'general-lattice': lattice}[name]
     runs = {}
     for mode in ('limits', 'brakes'):
         sc = with_limits(dataclasses.replace(base, controller=dict(
@@ -140,7 +169,7 @@ def test_adaptation_freeze_brakes_matches_the_numpy_path_where_the_brakes_act(
     c = simulate_batch_fast(*args, step_disturbance=steps, engine='c')
     agree(runs['brakes'], c)
     on, off = runs['brakes']['weight_norms'], runs['limits']['weight_norms']
-    # the option acted: |W_i| differ by 24 % (tuned) and 29 % (general) of their largest
+    # the option acted: |W_i| differ by 24 % (tuned) and 29 % (general-lattice) of their largest
     assert np.max(np.abs(on - off)) > 0.05 * np.max(np.abs(off)), name
 
 
@@ -213,6 +242,13 @@ def test_what_it_does_not_support_is_refused_by_name(paper):
     with pytest.raises(NotImplementedError, match=r'centred at the origin, got box_center '
                                                   r'\[0.0, 0.05, 0.0\]'):
         simulate_batch_fast(moved, engine='c')
+    for basis in ('regressor', 'regressor_axes'):      # of the regressor bases, shared only
+        other = type(paper)(paper.name, paper.path, 0.01, dict(paper.controller, **{
+            'nn.basis': basis, 'nn.velocity_scale': 1.0, 'nn.acceleration_scale': 3.0}),
+            paper.plant, paper.reference)
+        with pytest.raises(NotImplementedError, match=f'no nn.basis {basis} .*runs '
+                                                      'regressor_shared'):
+            simulate_batch_fast(other, engine='c')
 
 
 def test_a_changed_source_builds_a_new_library(tmp_path, monkeypatch):

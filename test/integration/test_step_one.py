@@ -1,7 +1,8 @@
 """engine.c's one-robot step (``ibnlf_step_one``, through ``offline.engine.one``), which the
 controller node's compiled hot path runs, against ``IblfController.step`` (numpy), to 1e-9:
-a few hundred random feasible states per scenario (paper, tuned, general), with measured
-intervals of every kind (zero, negative, capped), parameter changes (gains, and a new NN),
+a few hundred random feasible states per scenario (paper, tuned, general, general-lattice),
+with measured intervals of every kind (zero, negative, capped), parameter changes (gains, and
+a new NN),
 ``reset_adaptation``, freezing and a discarded pending step in between. Every field the
 node reads (tau, x, z, omega, tau_x, tau_unsaturated, weight norms, p_hat, barrier margin,
 shortfall, saturated, violation, dt_capped) and the weights themselves are compared.
@@ -43,6 +44,12 @@ def general():
     return load_scenario('general')
 
 
+@pytest.fixture(scope='module')
+def lattice():
+    from ibnlf_ros.scenario import load_scenario
+    return load_scenario('general-lattice')
+
+
 def close(a, b, what):
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     err = np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0)
@@ -72,6 +79,7 @@ def compare(sc, seed, n=300, freeze=None):
     # samples after which no adaptation is pending though no limit bound, the box held and
     # nothing froze it: a brake acted under adaptation_freeze 'brakes'
     braked = {'limits': 0, 'brakes': 0}
+    far = 0             # ... or the tracking error was adaptation_max_error or more
     for k in range(n):
         what = events.get(k)
         if what == 'gains':
@@ -99,6 +107,9 @@ def compare(sc, seed, n=300, freeze=None):
         q = q0[k] + rng.normal(0.0, 0.02, 3)
         dq = rng.normal(0.0, 0.5, 3) * (8.0 if k % 5 == 0 else 1.0)
         xd = rng.uniform(-0.9, 0.9, 3) * kc
+        if p.adaptation_max_error > 0.0 and k % 2:
+            # every other reference next to the arm: inside adaptation_max_error there
+            xd = np.clip(kin.fk(q) + rng.normal(0.0, 0.02, 3), -0.9 * kc, 0.9 * kc)
         dxd = rng.normal(0.0, 0.3, 3)
         ddxd = rng.normal(0.0, 1.0, 3)
         dt = rng.choice([0.001, 0.001, 0.001, 0.0, -0.001, 0.05, 0.0005])
@@ -115,30 +126,43 @@ def compare(sc, seed, n=300, freeze=None):
         close(o.adapted_dt, d.adapted_dt[0], f'adapted_dt at {k}')
         assert bool(c.state.active[0]) == bool(ref.state.active[0]), k
         if not (ref.state.active[0] or d.saturated[0] or d.violation[0] or ref.frozen):
-            braked[ref.params.adaptation_freeze] += 1
+            e = ref.params.adaptation_max_error
+            if e > 0.0 and np.linalg.norm(d.z[0]) >= e:
+                far += 1
+            else:
+                braked[ref.params.adaptation_freeze] += 1
         stats['saturated'] += bool(o.saturated)
         stats['violation'] += bool(o.violation)
         stats['capped'] += bool(o.dt_capped)
         stats['adapted'] += o.adapted_dt > 0.0
     close(c.state.W, ref.state.W, 'W at the end')
     close(c.state.p_hat, ref.state.p_hat, 'p_hat at the end')
-    stats.update({f'braked_{k}': v for k, v in braked.items()})
+    stats.update({f'braked_{k}': v for k, v in braked.items()}, far=far)
     return stats
 
 
 @pytest.mark.parametrize('name,freeze', [('paper', None), ('tuned', None), ('general', None),
-                                         ('tuned', 'brakes'), ('general', 'limits')])
-def test_one_step_matches_the_numpy_step(name, freeze, paper, tuned, general):
-    """Each scenario as its YAML says (general: adaptation_freeze brakes) and with the other
-    adaptation_freeze first; either way the other one is in effect for half the samples."""
-    sc = {'paper': paper, 'tuned': tuned, 'general': general}[name]
-    stats = compare(sc, seed={'paper': 1, 'tuned': 2, 'general': 3}[name], freeze=freeze)
+                                         ('tuned', 'brakes'), ('general', 'limits'),
+                                         ('general-lattice', None),
+                                         ('general-lattice', 'limits')])
+def test_one_step_matches_the_numpy_step(name, freeze, paper, tuned, general, lattice):
+    """Each scenario as its YAML says (general and general-lattice: adaptation_freeze brakes)
+    and with the other adaptation_freeze first; either way the other one is in effect for half
+    the samples. general is the regressor basis (one theta, adaptation_max_error 0.1),
+    general-lattice the structured basis."""
+    sc = {'paper': paper, 'tuned': tuned, 'general': general, 'general-lattice': lattice}[name]
+    far = sc.controller_params.adaptation_max_error > 0.0
+    stats = compare(sc, seed={'paper': 1, 'tuned': 2, 'general': 3, 'general-lattice': 3}[name],
+                    n=600 if far else 300, freeze=freeze)
     # the draws reach the branches that matter: adaptation steps, capped gaps, and the
     # safety filter (a state held to numpy only in the quiet branch would prove little)
     assert stats['adapted'] > 50 and stats['capped'] > 10, stats
     assert stats['saturated'] + stats['violation'] > 5, stats
     # adaptation_freeze brakes froze where only a brake acted, and limits never did
-    assert stats['braked_brakes'] > 5 and stats['braked_limits'] == 0, stats
+    # (with adaptation_max_error most frozen samples are far from the reference: see below)
+    assert stats['braked_brakes'] > (0 if far else 5) and stats['braked_limits'] == 0, stats
+    # adaptation_max_error froze where only the tracking error was large (general)
+    assert (stats['far'] > 5) == far, stats
 
 
 def test_a_reference_outside_the_box_is_refused_and_changes_nothing(paper):

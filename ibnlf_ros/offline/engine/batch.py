@@ -103,9 +103,10 @@ def unsupported(sc, law: str = 'iblf') -> str | None:
         return f'the compiled engine is RRP only, got robot {sc.controller["robot"]!r}'
     if PlantConfig(sc.plant).payload_step_time >= 0.0:
         return 'the compiled engine has no payload step'
-    if sc.controller_params.nn.basis in ('regressor', 'regressor_axes', 'regressor_shared'):
+    if sc.controller_params.nn.basis in ('regressor', 'regressor_axes'):
         return (f'the compiled engine has no nn.basis '
-                f'{sc.controller_params.nn.basis} (numpy only)')
+                f'{sc.controller_params.nn.basis} (numpy only; of the regressor bases it '
+                f'runs regressor_shared)')
     center = sc.controller_params.box_center
     if np.any(center != 0.0):
         return (f'the compiled engine knows only a box centred at the origin, got '

@@ -116,7 +116,9 @@ class IblfParams(Record):
                 ('keep_r_min', _D), ('keep_decel', _D), ('keep_gain', _D),
                 ('keep_stiffness', _D), ('keep_zone', _D), ('spin_speed', _D),
                 ('spin_gain', _D), ('max_adaptation_dt', _D), ('input_scale', _D * 12),
-                ('freeze_on_brake', _I64)]
+                ('freeze_on_brake', _I64), ('max_error', _D), ('regressor', _I64),
+                ('reg_inv_acceleration', _D), ('reg_inv_velocity', _D),
+                ('reg_inv_friction', _D), ('reg_factor_limit', _D)]
 
 
 class PlantParams(Record):

@@ -62,7 +62,18 @@ typedef struct {
     double input_scale[12];     /* RBFNetwork.layout().scale: Z is scaled by it */
     i64 freeze_on_brake;        /* adaptation_freeze: 1 'brakes' (no adaptation while a brake
                                    acts, as while the limits bind), 0 'limits' */
+    double max_error;           /* adaptation_max_error: no adaptation while |z| >= this [m];
+                                   0: off */
+    /* nn.basis regressor_shared (RegressorBasis(shared=True), ibnlf_ros/core/regressor.py):
+       1 selects it (the RBF and structured records are then NULL), 0 another basis */
+    i64 regressor;
+    double reg_inv_acceleration; /* 1 / a_s [s^2/m] */
+    double reg_inv_velocity;    /* 1 / v_s [s/m] */
+    double reg_inv_friction;    /* 1 / eps_f [s/rad, s/m] */
+    double reg_factor_limit;    /* clip every factor to +-this; 0: no clip */
 } IblfParams;
+
+#define REG_FACTORS 11          /* SHARED_FACTORS: S_i (11,) per axis, one theta */
 
 /* The plant (sim_plant: RRPDynamics without the per-robot m3, and PlantConfig) */
 typedef struct {
@@ -125,7 +136,10 @@ static const FieldInfo PARAMS_FIELDS[] = {
     FIELD(IblfParams, keep_gain), FIELD(IblfParams, keep_stiffness),
     FIELD(IblfParams, keep_zone), FIELD(IblfParams, spin_speed), FIELD(IblfParams, spin_gain),
     FIELD(IblfParams, max_adaptation_dt), FIELD(IblfParams, input_scale),
-    FIELD(IblfParams, freeze_on_brake), {NULL, 0, 0}};
+    FIELD(IblfParams, freeze_on_brake), FIELD(IblfParams, max_error),
+    FIELD(IblfParams, regressor), FIELD(IblfParams, reg_inv_acceleration),
+    FIELD(IblfParams, reg_inv_velocity), FIELD(IblfParams, reg_inv_friction),
+    FIELD(IblfParams, reg_factor_limit), {NULL, 0, 0}};
 static const FieldInfo PLANT_FIELDS[] = {
     FIELD(PlantParams, m2), FIELD(PlantParams, I1), FIELD(PlantParams, I2),
     FIELD(PlantParams, l1), FIELD(PlantParams, fv), FIELD(PlantParams, fc),
@@ -377,6 +391,65 @@ static void structured_factors(const StructuredLayout *L, const double *Z, const
             v[j] = pmin(pmax(v[j], -L->factor_limit), L->factor_limit);
 }
 
+/* RegressorBasis._one (shared): the per-axis factors S_i (3 x REG_FACTORS, row-major) of
+ * (R2) in docs/derivations.md, from Z = [x, dx, alpha, dalpha], the measured q, dq and the
+ * Jacobian J; J^-1 by its adjugate, S = 0 where |det J| < 1e-12 (regressor.SINGULAR). */
+static void regressor_factors(const IblfParams *P, const double *Z, const double *q,
+                              const double *dq, double J[3][3], double l1, double *S)
+{
+    double a = J[0][0], b = J[0][1], c = J[0][2], d = J[1][0], e = J[1][1], f = J[1][2];
+    double g = J[2][0], hh = J[2][1], k = J[2][2];
+    double A = e * k - f * hh, B = f * g - d * k, C = d * hh - e * g;
+    double det = a * A + b * B + c * C;
+    if (!(fabs(det) >= 1e-12)) {
+        for (int j = 0; j < 3 * REG_FACTORS; j++)
+            S[j] = 0.0;
+        return;
+    }
+    double r = 1.0 / det;
+    double inv[3][3] = {{A * r, (c * hh - b * k) * r, (b * f - c * e) * r},
+                        {B * r, (a * k - c * g) * r, (c * d - a * f) * r},
+                        {C * r, (b * g - a * hh) * r, (a * e - b * d) * r}};
+    const double *al = Z + 6, *da = Z + 9;
+    double dqr[3], rhs[3], ddqr[3], Jd[3][3];
+    for (int m = 0; m < 3; m++)
+        dqr[m] = inv[m][0] * al[0] + inv[m][1] * al[1] + inv[m][2] * al[2];
+    /* rrp_jacobian_dot */
+    double s = sin(q[1]), co = cos(q[1]), s1 = sin(q[0]), c1 = cos(q[0]), q3 = q[2];
+    double d1 = dq[0], d2 = dq[1], d3 = dq[2];
+    Jd[0][0] = 0.0;
+    Jd[0][1] = -d3 * s - q3 * co * d2;
+    Jd[0][2] = -s * d2;
+    Jd[1][0] = -l1 * c1 * d1 - d3 * s * c1 - q3 * co * c1 * d2 + q3 * s * s1 * d1;
+    Jd[1][1] = -d3 * co * s1 + q3 * s * s1 * d2 - q3 * co * c1 * d1;
+    Jd[1][2] = -co * s1 * d2 - s * c1 * d1;
+    Jd[2][0] = -l1 * s1 * d1 - d3 * s * s1 - q3 * co * s1 * d2 - q3 * s * c1 * d1;
+    Jd[2][1] = d3 * co * c1 - q3 * s * c1 * d2 - q3 * co * s1 * d1;
+    Jd[2][2] = co * c1 * d2 - s * s1 * d1;
+    for (int m = 0; m < 3; m++)
+        rhs[m] = da[m] - (Jd[m][0] * dqr[0] + Jd[m][1] * dqr[1] + Jd[m][2] * dqr[2]);
+    for (int m = 0; m < 3; m++)
+        ddqr[m] = inv[m][0] * rhs[0] + inv[m][1] * rhs[1] + inv[m][2] * rhs[2];
+    double ia = P->reg_inv_acceleration, iv = P->reg_inv_velocity, ifr = P->reg_inv_friction;
+    double th[3] = {tanh(dq[0] * ifr), tanh(dq[1] * ifr), tanh(dq[2] * ifr)};
+    for (int i = 0; i < 3; i++) {
+        double *Si = S + i * REG_FACTORS;
+        double jit[3] = {inv[0][i], inv[1][i], inv[2][i]};      /* row i of J^-T */
+        int f_ = 0;
+        Si[f_++] = da[i] * ia;
+        Si[f_++] = i == 0 ? 1.0 : 0.0;
+        for (int m = 0; m < 3; m++)
+            Si[f_++] = jit[m] * ddqr[m] * ia;
+        for (int m = 0; m < 3; m++)
+            Si[f_++] = jit[m] * dq[m] * iv;
+        for (int m = 0; m < 3; m++)
+            Si[f_++] = jit[m] * th[m];
+        if (P->reg_factor_limit > 0.0)
+            for (int j = 0; j < REG_FACTORS; j++)
+                Si[j] = pmin(pmax(Si[j], -P->reg_factor_limit), P->reg_factor_limit);
+    }
+}
+
 /* One entry j of the NN layer with its value sj: the Euler step of (22) on W[.][j] (with S[j]
  * still the previous sample's S), then |W|^2 and W^T S accumulated and S[j] = sj; the same
  * operations in the same order for either basis. */
@@ -423,7 +496,7 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                  double *tau, StepOut *o, double *E, int *flags)
 {
     const double *kc = P->kc, *lim = P->effort_limit;
-    const i64 nodes = lat != NULL ? lat->size : net->nodes;
+    const i64 nodes = P->regressor ? REG_FACTORS : lat != NULL ? lat->size : net->nodes;
     double *ph = p_hat + 3 * i, *omp = om_prev + 3 * i, *dpp = dp_prev + 3 * i;
     double *wn = o->wn;
     /* forward Euler of (22)-(23) with the previous derivative. The weights are updated in
@@ -431,10 +504,11 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
        _step's two); every element and every sum sees the same operations in the same
        order as there, so the results are the same to the bit. */
     int upd = h > 0.0 && active[i];
-    double fw[3] = {1.0, 1.0, 1.0}, ho[3] = {0.0, 0.0, 0.0};
+    double fw[3] = {1.0, 1.0, 1.0}, ho[3] = {0.0, 0.0, 0.0}, hgs[3] = {0.0, 0.0, 0.0};
     if (upd) {
         for (int a = 0; a < 3; a++) {
             double hg = h * P->gamma[a];
+            hgs[a] = hg;
             fw[a] = 1.0 - hg * P->sigma[a];
             ho[a] = hg * omp[a];
             ph[a] = pmax(ph[a] + h * dpp[a], 0.0);
@@ -467,7 +541,29 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     }
     double acc[3] = {0.0, 0.0, 0.0}, ws[3] = {0.0, 0.0, 0.0};
     double *W0 = Wi, *W1 = Wi + nodes, *W2 = Wi + 2 * nodes;
-    if (lat != NULL) {
+    if (P->regressor) {
+        /* regressor_shared: one theta (the rows of W equal), (R3): W_a = W_a (1 - h Gamma_a
+           sigma_a) - h Gamma_a sum_j omega_j S_j with the previous sample's S (in S, 3 x
+           REG_FACTORS), then the new S_a and W_a^T S_a per axis */
+        double Sn[3 * REG_FACTORS];
+        regressor_factors(P, Z, qm, dqm, J, l1, Sn);
+        double *Wr[3] = {W0, W1, W2};
+        for (i64 j = 0; j < REG_FACTORS; j++) {
+            double gj = upd ? (omp[0] * S[j] + omp[1] * S[REG_FACTORS + j])
+                              + omp[2] * S[2 * REG_FACTORS + j] : 0.0;
+            for (int a = 0; a < 3; a++) {
+                double w = Wr[a][j];
+                if (upd) {
+                    w = w * fw[a];
+                    w = w - hgs[a] * gj;
+                    Wr[a][j] = w;
+                }
+                acc[a] += w * w;
+                ws[a] += w * Sn[a * REG_FACTORS + j];
+            }
+        }
+        memcpy(S, Sn, sizeof Sn);
+    } else if (lat != NULL) {
         /* S = g (x) v: node (a, b, c) is (g1_a g2_b) g3_c, entry j = node m + k is it times
            v_k. S is never stored: S holds the factors g1, g2, g3, v of the previous sample,
            from which its entries are rebuilt by the same products (so bit for bit the S the
@@ -669,7 +765,10 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     }
     for (int j = 0; j < 3; j++)
         tau[j] = pmin(pmax(raw[j], -lim[j]), lim[j]);
-    active[i] = !(over || viol || (P->freeze_on_brake && braking));
+    int far = P->max_error > 0.0
+              && sqrt(o->z[0] * o->z[0] + o->z[1] * o->z[1] + o->z[2] * o->z[2])
+                 >= P->max_error;
+    active[i] = !(over || viol || (P->freeze_on_brake && braking) || far);
     for (int a = 0; a < 3; a++) {
         omp[a] = om[a];
         dpp[a] = om[a] * tw[a] - P->sigma_p[a] * ph[a];
@@ -701,10 +800,12 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
                 i64 rec_k, i64 record, i64 track, double *track_out, i64 *status, i64 i0,
                 i64 i1)
 {
-    const int rbf = lat == NULL;
-    const i64 nodes = rbf ? net->nodes : lat->size;
-    const i64 sstride = rbf ? nodes : lat->lattice[0] + lat->lattice[1] + lat->lattice[2]
-                                       + lat->factors;        /* S_prev's row */
+    const int reg = P->regressor != 0;
+    const int rbf = !reg && lat == NULL;
+    const i64 nodes = reg ? REG_FACTORS : rbf ? net->nodes : lat->size;
+    const i64 sstride = reg ? 3 * REG_FACTORS : rbf ? nodes
+                        : lat->lattice[0] + lat->lattice[1] + lat->lattice[2]
+                          + lat->factors;        /* S_prev's row */
     const i64 nk = rbf ? net->nk : 0, fcols = rbf ? net->fcols : 0;
     const i64 fwidth = rbf ? net->fwidth : 0;
     const i64 *fidx = rbf ? net->fidx : NULL;
@@ -715,7 +816,7 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
        parallel threads): the factored RBF layer's exponentials, or the structured basis's
        per-axis Gaussians and factors */
     i64 frows = nk > 0 ? nk : 1;
-    i64 scratch = rbf ? frows * (fwidth > 0 ? fwidth : 1)
+    i64 scratch = reg ? 1 : rbf ? frows * (fwidth > 0 ? fwidth : 1)
                       : lat->lattice[0] + lat->lattice[1] + lat->lattice[2] + lat->factors;
     double *E = malloc(sizeof(double) * (size_t)scratch);
     u8 *same = malloc((size_t)(nodes > 0 ? nodes : 1));

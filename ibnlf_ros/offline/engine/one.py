@@ -55,6 +55,9 @@ def unsupported(robot: str, law: str, params) -> str | None:
     if np.any(params.box_center != 0.0):
         return (f'the compiled hot path knows only a box centred at the origin, got '
                 f'box_center {params.box_center.tolist()}')
+    if params.nn.basis in ('regressor', 'regressor_axes'):
+        return (f'the compiled hot path has no nn.basis {params.nn.basis} (of the regressor '
+                f'bases, regressor_shared only)')
     return None
 
 
@@ -62,6 +65,10 @@ def layer(p, kin):
     """(net record or None, lattice record or None, l, S_prev length, scratch length, same,
     input_scale) of the NN of ``p`` (as batch.prepare packs them)."""
     from .batch import factor_centres
+    if p.nn.basis == 'regressor_shared':          # in IblfParams (params_record): no layout
+        from ...core.regressor import SHARED_FACTORS
+        size = len(SHARED_FACTORS)
+        return None, None, size, 3 * size, 1, np.zeros(size, np.uint8), np.zeros(12)
     if p.nn.basis == 'rbf':
         layout = RBFNetwork(p.nn).layout()
         ck, ck2 = layout.centres, layout.centres_sq
@@ -90,6 +97,7 @@ def layer(p, kin):
 
 
 def params_record(p, kin, input_scale) -> clib.IblfParams:
+    reg = p.nn.basis == 'regressor_shared'
     b_decel, b_gain, b_zone, b_stiff = saturation.brake_parameters(p.effort_limit,
                                                                    p.safety_mass, p.kc)
     r_min, k_decel, k_gain, k_stiff = saturation.keep_out_parameters(p.effort_limit,
@@ -101,7 +109,12 @@ def params_record(p, kin, input_scale) -> clib.IblfParams:
         keep_decel=k_decel, keep_gain=k_gain, keep_stiffness=k_stiff,
         keep_zone=saturation.KEEP_OUT_ZONE, spin_speed=saturation.spin_speed(p.effort_limit),
         spin_gain=saturation.SPIN_GAIN, max_adaptation_dt=p.max_adaptation_dt,
-        input_scale=input_scale, freeze_on_brake=int(p.adaptation_freeze == 'brakes'))
+        input_scale=input_scale, freeze_on_brake=int(p.adaptation_freeze == 'brakes'),
+        max_error=p.adaptation_max_error, regressor=int(reg), reg_inv_acceleration=(
+            1.0 / p.nn.acceleration_scale if reg else 0.0),
+        reg_inv_velocity=1.0 / p.nn.velocity_scale if reg else 0.0,
+        reg_inv_friction=1.0 / p.nn.friction_width if reg else 0.0,
+        reg_factor_limit=p.nn.factor_limit if reg else 0.0)
 
 
 class CompiledModel:

@@ -149,6 +149,8 @@ def test_freeze_and_reset():
     ({'bogus': 1.0}, 'bogus: unknown parameter'),
     ({'adaptation_freeze': 'brake'},
      r"adaptation_freeze: expected one of \['limits', 'brakes'\], got 'brake'"),
+    ({'adaptation_max_error': -0.1}, r'adaptation_max_error: expected every value >= 0, got -0.1'),
+    ({'adaptation_max_error': float('nan')}, 'adaptation_max_error: expected finite numbers'),
 ])
 def test_bad_parameters_name_the_field_value_and_expectation(over, msg):
     with pytest.raises(ValueError, match=msg):
@@ -162,6 +164,9 @@ def test_parameter_dataclass_validates_directly():
     with pytest.raises(ParameterError, match=r"adaptation_freeze must be one of 'limits', "
                                              r"'brakes', got 'always'"):
         type(p)(**{**p.__dict__, 'adaptation_freeze': 'always'})
+    with pytest.raises(ParameterError, match=r'adaptation_max_error must be a finite number '
+                                             r'>= 0 \[m\], got -1.0'):
+        type(p)(**{**p.__dict__, 'adaptation_max_error': -1.0})
 
 
 def test_batched_step_equals_separate_steps():
@@ -261,6 +266,33 @@ def test_adaptation_freeze_brakes_stops_the_adaptation_while_a_brake_acts(batch)
     assert np.all(W == 0.0) and np.array_equal(p_hat, p_hat0)     # nothing adapted
     W, p_hat, p_hat0 = after['limits']
     assert np.abs(W).max() > 1e-6 and not np.array_equal(p_hat, p_hat0)   # adapted
+
+
+@pytest.mark.parametrize('batch', [1, 2])
+def test_adaptation_max_error_stops_the_adaptation_while_the_error_is_large(batch):
+    """adaptation_max_error e: no step of (22)-(23) follows a sample where ||z|| >= e, one
+    follows where ||z|| < e; 0 (the default) adapts at any error. No limit binds and no brake
+    acts here, so nothing else freezes it."""
+    x0 = np.array([0.1, 0.6, 0.7])
+    q = KIN.ik(x0)
+    if batch == 2:
+        q = np.stack([q, q])
+    dq = np.zeros_like(q)
+    got = {}
+    for e, off in ((0.0, 0.3), (0.1, 0.3), (0.1, 0.05)):
+        xd = x0 + np.array([0.0, off, 0.0])                      # ||z|| = off
+        p = controller_params_from({'gamma': [500.0] * 3, 'sigma': [0.01] * 3,
+                                    'adaptation_max_error': e})
+        c = IblfController(p, batch=batch)
+        _, d = c.step(q, dq, xd, np.zeros(3), np.zeros(3), 0.0)
+        assert np.allclose(np.linalg.norm(d.z, axis=-1), off)
+        assert not d.saturated.any() and not d.violation.any()
+        p_hat = c.state.p_hat.copy()
+        c.step(q, dq, xd, np.zeros(3), np.zeros(3), 0.001)
+        got[e, off] = (np.abs(c.state.W).max(), not np.array_equal(c.state.p_hat, p_hat))
+    assert got[0.0, 0.3][0] > 1e-6 and got[0.0, 0.3][1]          # off: adapts at 0.3 m
+    assert got[0.1, 0.3] == (0.0, False)                          # 0.3 >= 0.1: frozen
+    assert got[0.1, 0.05][0] > 1e-6 and got[0.1, 0.05][1]        # 0.05 < 0.1: adapts
 
 
 def test_adaptation_freeze_brakes_is_the_default_law_where_no_brake_acts():

@@ -212,11 +212,11 @@ def test_default_basis_is_unchanged_and_controller_uses_the_structured_one():
     assert tau.shape == (2, 3) and np.isfinite(tau).all()
 
 
-def test_general_preset_runs_on_numpy_and_keeps_paper_and_tuned():
+def test_the_lattice_preset_runs_on_numpy_and_keeps_paper_and_tuned():
     from ibnlf_ros.offline.engine.batch import unsupported
     from ibnlf_ros.offline.simulate import choose_engine, simulate_batch
     from ibnlf_ros.scenario import load_scenario
-    sc = load_scenario('general', 0.2)
+    sc = load_scenario('general-lattice', 0.2)
     assert sc.controller_params.nn.basis == 'structured'
     assert choose_engine(sc, 'numpy')[0] == 'numpy'
     assert unsupported(sc) is None         # the C engine has it too (test_c_engine.py)

@@ -40,6 +40,11 @@ def general():
     return load_scenario('general')
 
 
+@pytest.fixture(scope='module')
+def lattice():
+    return load_scenario('general-lattice')
+
+
 def _random_weights(identity, seed=0):
     rng = np.random.default_rng(seed)
     l_ = identity['basis']['features']
@@ -47,7 +52,7 @@ def _random_weights(identity, seed=0):
         rng.uniform(0.0, 5.0, 3)
 
 
-@pytest.mark.parametrize('name', ['tuned', 'general', 'paper'])
+@pytest.mark.parametrize('name', ['tuned', 'general', 'general-lattice', 'paper'])
 def test_round_trip_is_exact(tmp_path, name):
     sc = load_scenario(name)
     ident = _identity(sc)
@@ -112,8 +117,8 @@ def test_each_mismatch_is_refused_naming_the_value_seen_and_expected(tmp_path, t
         assert {'basis.features', 'basis.nodes', 'basis.centres_sha256'} <= set(keys)
 
 
-def test_a_structured_preset_refuses_the_weights_of_an_rbf_preset(tmp_path, tuned, general):
-    err = _refused(tmp_path, _identity(tuned), _identity(general))
+def test_a_structured_preset_refuses_the_weights_of_an_rbf_preset(tmp_path, tuned, lattice):
+    err = _refused(tmp_path, _identity(tuned), _identity(lattice))
     d = {k: (a, b) for k, a, b in err.differences}
     assert d['basis.basis'] == ('rbf', 'structured')
     assert d['basis.features'] == (400, 6897)
@@ -121,8 +126,18 @@ def test_a_structured_preset_refuses_the_weights_of_an_rbf_preset(tmp_path, tune
     assert 'basis.basis: file "rbf", expected "structured"' in str(err)
     assert 'basis.lattice: file (none), expected [3, 11, 11]' in str(err)
     # and the other way round
-    err = _refused(tmp_path, _identity(general), _identity(tuned))
+    err = _refused(tmp_path, _identity(lattice), _identity(tuned))
     assert 'basis.basis: file "structured", expected "rbf"' in str(err)
+
+
+def test_general_refuses_the_weights_of_general_before_2026_12_25(tmp_path, general, lattice):
+    """A weights file saved with general's lattice (now general-lattice) is refused by
+    today's general, the regressor basis, naming the basis and its length."""
+    err = _refused(tmp_path, _identity(lattice), _identity(general))
+    d = {k: (a, b) for k, a, b in err.differences}
+    assert d['basis.basis'] == ('structured', 'regressor_shared')
+    assert d['basis.features'] == (6897, 11)
+    assert 'basis.basis: file "structured", expected "regressor_shared"' in str(err)
 
 
 @pytest.mark.parametrize('change,key', [
@@ -134,13 +149,13 @@ def test_a_structured_preset_refuses_the_weights_of_an_rbf_preset(tmp_path, tune
     ({'nn.friction_width': 0.05}, 'basis.friction_width'),
     ({'nn.factor_limit': 0.0}, 'basis.factor_limit'),
 ])
-def test_a_structured_layout_change_is_refused(tmp_path, general, change, key):
-    values = dict(general.controller, **change)
-    err = _refused(tmp_path, _identity(general), _identity(values))
+def test_a_structured_layout_change_is_refused(tmp_path, lattice, change, key):
+    values = dict(lattice.controller, **change)
+    err = _refused(tmp_path, _identity(lattice), _identity(values))
     keys = [k for k, _, _ in err.differences]
     assert keys == [key] or (key == 'basis.lattice' and keys == ['basis.features', key])
     name = key.replace('basis.', 'nn.')
-    seen, expected = json.dumps(general.controller[name]), json.dumps(change[name])
+    seen, expected = json.dumps(lattice.controller[name]), json.dumps(change[name])
     assert f'{key}: file {seen}, expected {expected}' in str(err)
 
 
@@ -263,7 +278,7 @@ def test_wrong_shapes_and_non_finite_weights_are_refused(tmp_path, tuned):
         read_weights(bad, ident)
 
 
-@pytest.mark.parametrize('name', ['tuned', 'general'])
+@pytest.mark.parametrize('name', ['tuned', 'general', 'general-lattice'])
 def test_a_controller_started_from_a_snapshot_commands_what_the_saved_one_commands(
         tmp_path, name):
     sc = load_scenario(name)
