@@ -1029,7 +1029,7 @@ def bench_fast(quick: bool) -> dict:
     return {'batched': batched, 'simulate_paper_whole_process': whole}
 
 
-# -- 6c. the general preset (the structured basis): the node's step and the engines ---------
+# -- 6c. the general preset (the regressor basis since 2026-12-25): the node's step, the engines
 
 def _closed_loop_inputs(sc):
     """(q, dq, x_ref, dx_ref, ddx_ref) per sample of a closed loop of ``sc``, measured as the
@@ -1763,7 +1763,7 @@ def main(argv=None) -> int:
         progress('the compiled C engine beside the numpy path')
         out['fast_engine'] = bench_fast(a.quick)
     if 'general' in want:
-        progress('general: the node step with the structured basis, and C beside numpy')
+        progress('general: the node step with its basis, and C beside numpy')
         out['general'] = bench_general(a.quick)
         if a.baseline:
             progress(f'general: the node step beside revision {a.baseline}\'s')

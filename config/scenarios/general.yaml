@@ -31,7 +31,7 @@ ibnlf_controller:
     adaptation_max_error: 0.1           # [m]
     nn:
       basis: 'regressor_shared'         # the rigid-body regressor, one theta (R3)
-      velocity_scale: 1.0               # v_s [m/s, rad/s]: about the joints' speeds
+      velocity_scale: 1.5               # v_s [m/s, rad/s]: about the joints' speeds
       acceleration_scale: 3.0           # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
       factor_limit: 10.0                # clip factors: bounded S near the keep-out cylinder

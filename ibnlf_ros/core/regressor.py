@@ -86,6 +86,19 @@ def rrp_jacobian_dot(q: np.ndarray, dq: np.ndarray, l1: float) -> np.ndarray:
     return Jd
 
 
+def _jacobian_dot_one(q: list, dq: list, l1: float) -> list:
+    """``rrp_jacobian_dot`` of one robot on floats (the same expressions): rows of J_dot."""
+    q1, q2, q3 = q
+    d1, d2, d3 = dq
+    s, c = math.sin(q2), math.cos(q2)
+    s1, c1 = math.sin(q1), math.cos(q1)
+    return [[0.0, -d3 * s - q3 * c * d2, -s * d2],
+            [-l1 * c1 * d1 - d3 * s * c1 - q3 * c * c1 * d2 + q3 * s * s1 * d1,
+             -d3 * c * s1 + q3 * s * s1 * d2 - q3 * c * c1 * d1, -c * s1 * d2 - s * c1 * d1],
+            [-l1 * s1 * d1 - d3 * s * s1 - q3 * c * s1 * d2 - q3 * s * c1 * d1,
+             d3 * c * c1 - q3 * s * c1 * d2 - q3 * c * s1 * d1, c * c1 * d2 - s * s1 * d1]]
+
+
 class RegressorBasis:
     """S(Z, dq, q, J) for Z (..., 12) = [x, dx, alpha, dalpha]: (..., 31) for ``regressor``,
     (..., 3, 11) per axis (module docstring). Where J is singular (|det J| < ``SINGULAR``, on
@@ -181,7 +194,7 @@ class RegressorBasis:
                [C * r, (b * g - a * h) * r, (a * e - b * d) * r]]
         al, da = z[6:9], z[9:12]
         dqr = [inv[m][0] * al[0] + inv[m][1] * al[1] + inv[m][2] * al[2] for m in range(3)]
-        Jd = rrp_jacobian_dot(np.array(q), np.array(dq), self.l1).tolist()
+        Jd = _jacobian_dot_one(q, dq, self.l1)
         rhs = [da[m] - (Jd[m][0] * dqr[0] + Jd[m][1] * dqr[1] + Jd[m][2] * dqr[2])
                for m in range(3)]
         ddqr = [inv[m][0] * rhs[0] + inv[m][1] * rhs[1] + inv[m][2] * rhs[2] for m in range(3)]

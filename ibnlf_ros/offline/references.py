@@ -156,10 +156,12 @@ def with_references(sc: Scenario, specs) -> Scenario:
 
 def learning_off(sc: Scenario) -> Scenario:
     """The same law and gains with the paper's leaky NN (no learning to speak of): every nn.*
-    parameter at its default, then the paper's NN, Gamma and sigma."""
+    parameter at its default, then the paper's NN, Gamma and sigma, adapting at any error as
+    the paper's (adaptation_max_error 0, which general sets to 0.1 m)."""
     from ibnlf_ros.params.controller import CONTROLLER_SCHEMA
     nn = {p.name: p.default for p in CONTROLLER_SCHEMA if p.name.startswith('nn.')}
-    return dataclasses.replace(sc, controller=dict(sc.controller, **{**nn, **PAPER_NN}),
+    return dataclasses.replace(sc, controller=dict(sc.controller, **{**nn, **PAPER_NN},
+                                                   adaptation_max_error=0.0),
                                name=f'{sc.name}-off')
 
 

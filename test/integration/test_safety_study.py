@@ -97,7 +97,8 @@ def test_safety_compiled_agrees_with_the_numpy_path_on_general(tmp_path):
     command on the numpy path: the same draws, so the same outcome counts, and every
     metric of summary.json to 1e-9, the sweep's too; its most overloaded level leaves the
     box, so the counts are not trivially zero. The CSV rows (rounded by the writer) agree.
-    general runs with adaptation_freeze brakes (test_c_engine shows that it acts there)."""
+    general runs with adaptation_freeze brakes and adaptation_max_error 0.1 (test_c_engine
+    and test_step_one show that both act there)."""
     from ibnlf_ros.offline import safety
     from ibnlf_ros.scenario import load_scenario
     assert load_scenario('general').controller_params.adaptation_freeze == 'brakes'
@@ -190,16 +191,16 @@ GENERAL_CROSSED = {
 }
 
 
-def test_general_keeps_the_box_on_the_draws_that_left_it_only_with_adaptation_freeze_brakes():
-    """The C engine, 1 s, noise: with adaptation_freeze limits the draws leave the box again
-    (all seven with this noise seed, by up to 2.1 % of kc; at least five are asked for, as
-    another noise draw keeps the closest one inside), with brakes (general's setting) none
-    does, the closest at 0.981 kc."""
+def test_lattice_keeps_the_box_on_the_draws_that_left_it_only_with_adaptation_freeze_brakes():
+    """general-lattice (general until 2026-12-25). The C engine, 1 s, noise: with
+    adaptation_freeze limits the draws leave the box again (all seven with this noise seed, by
+    up to 2.1 % of kc; at least five are asked for, as another noise draw keeps the closest
+    one inside), with brakes (its setting) none does, the closest at 0.981 kc."""
     import dataclasses
 
     from ibnlf_ros.offline.engine.batch import simulate_batch_fast
     from ibnlf_ros.scenario import load_scenario
-    general = load_scenario('general')
+    general = load_scenario('general-lattice')
     assert general.controller_params.adaptation_freeze == 'brakes'
     n = len(GENERAL_CROSSED['payload'])
     out = {}
@@ -216,3 +217,54 @@ def test_general_keeps_the_box_on_the_draws_that_left_it_only_with_adaptation_fr
     assert np.count_nonzero(out['limits']['violations']) >= 5, out['limits']['violations']
     assert np.all(out['brakes']['violations'] == 0), out['brakes']['max_abs_x_over_kc']
     assert np.max(out['brakes']['max_abs_x_over_kc']) < 0.99
+
+
+# nine draws of `safety general --runs 200 --seed 2` (runs 5, 24, 83, 100, 109, 138, 143,
+# 160, 182) that left the box with general's regressor basis before adaptation_max_error
+# (docs/safety.md): heavily loaded, |d_1| 43-79 N
+REGRESSOR_CROSSED = {
+    'q0': np.array([[-3.878147, 1.634994, 0.760183], [-3.290876, 1.750747, 1.224856],
+                    [-2.336425, 1.654086, 1.022148], [-2.735382, 1.346725, 0.43719],
+                    [-1.877796, 1.768252, 1.115984], [-1.487507, 1.720189, 0.977823],
+                    [-0.272537, 1.84238, 0.764442], [0.844004, 1.512176, 1.199289],
+                    [-3.6469, 1.483293, 1.388721]]),
+    'payload': np.array([0.829232, 0.013594, 0.944403, 0.253956, 0.958349, 0.632671,
+                         0.414546, 0.981649, 0.403654]),
+    'd': np.array([[-74.206323, -7.974148, 46.611863], [-69.993646, -38.168171, -42.316442],
+                   [-43.183262, -3.995322, 59.549902], [60.970256, -39.03422, 65.311459],
+                   [-59.108568, 6.638232, -6.979472], [-63.517283, -40.218124, 33.961593],
+                   [77.092649, -20.999273, 62.650051], [-49.283728, -24.083245, 29.942053],
+                   [-78.8468, -33.33916, 17.629524]]),
+    't_on': np.array([1.156051, 0.0, 1.65802, 2.594461, 4.754521, 0.0, 0.969118, 0.0,
+                      4.246338]),
+    't_off': np.array([np.inf, np.inf, 2.879371, np.inf, np.inf, np.inf, np.inf, np.inf,
+                       6.042492]),
+}
+
+
+def test_general_keeps_the_box_on_the_draws_that_left_it_only_with_adaptation_max_error():
+    """general (the regressor basis). The C engine, 10 s, noise seed 6: with
+    adaptation_max_error 0 (adapting at any error) four of the nine draws leave the box again,
+    by up to 26 % of kc (at least two are asked for: runs near the bound are chaotic, and
+    other noise seeds let 2-4 leave, runs 24 and 138 always), with general's 0.1 m none does,
+    the closest at 0.977 kc."""
+    import dataclasses
+
+    from ibnlf_ros.offline.engine.batch import simulate_batch_fast
+    from ibnlf_ros.scenario import load_scenario
+    general = load_scenario('general')
+    assert general.controller_params.adaptation_max_error == 0.1
+    r = REGRESSOR_CROSSED
+    n = len(r['payload'])
+    out = {}
+    for e in (0.0, 0.1):
+        sc = with_limits(dataclasses.replace(general, controller=dict(
+            general.controller, adaptation_max_error=e)), 100.0, (1e-4, 1e-3), 10.0, seed=6)
+        load = np.abs(r['d']) + gravity_bound(sc, r['payload'])
+        assert np.all(load <= FEASIBLE_FRACTION * 100.0)            # inside the promise
+        out[e] = simulate_batch_fast(sc, r['q0'], np.zeros((n, 3)), r['payload'],
+                                     record=False, engine='c',
+                                     step_disturbance=(r['d'], r['t_on'], r['t_off']))['summary']
+    assert np.count_nonzero(out[0.0]['violations']) >= 2, out[0.0]['max_abs_x_over_kc']
+    assert np.all(out[0.1]['violations'] == 0), out[0.1]['max_abs_x_over_kc']
+    assert np.max(out[0.1]['max_abs_x_over_kc']) < 0.99

@@ -88,7 +88,7 @@ def test_another_presets_file_is_refused_naming_the_difference(learned, tmp_path
                   str(learned / 'w.npz'))
     assert r.returncode == 2
     assert 'belongs to another controller, not loaded' in r.stderr
-    assert 'basis.basis: file "rbf", expected "structured"' in r.stderr
+    assert 'basis.basis: file "rbf", expected "regressor_shared"' in r.stderr
     assert not (tmp_path / 'o').exists()                 # nothing ran
     r = _simulate(tmp_path, 'tuned', '--duration', '0.1', '--out', 'o', '--weights-in',
                   str(learned / 'first' / 'run.npz'))
@@ -131,7 +131,7 @@ def test_warmstart_set_measures_a_variant_of_the_preset(tmp_path):
     belong to the variant's basis (the preset's own identity refuses them)."""
     from ibnlf_ros.core.weights import WeightsMismatchError
     from ibnlf_ros.offline.warmstart import with_settings
-    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general',
+    r = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general-lattice',
                         '--kinds', 'circle,tour', '--learn', '1', '--window', '0.5',
                         '--set', 'nn.basis=regressor_shared', '--set', 'gamma=[500,500,500]',
                         '--save-dir', str(tmp_path)], capture_output=True, text=True,
@@ -140,15 +140,15 @@ def test_warmstart_set_measures_a_variant_of_the_preset(tmp_path):
     t = json.loads(r.stdout)
     assert t['settings']['basis'] == 'regressor_shared' and t['settings']['features'] == 11
     assert t['settings']['gamma'] == [500.0] * 3 and t['pairs_total'] == 2
-    variant = with_settings(load_scenario('general'), ['nn.basis=regressor_shared'])
+    variant = with_settings(load_scenario('general-lattice'), ['nn.basis=regressor_shared'])
     w = read_weights(tmp_path / 'tour-1.0.weights.npz', scenario_weights_identity(variant))
     np.testing.assert_array_equal(w.W[0], w.W[1])          # one theta for every axis
     with pytest.raises(WeightsMismatchError, match='basis.basis'):
         read_weights(tmp_path / 'tour-1.0.weights.npz',
-                     scenario_weights_identity(load_scenario('general')))
-    bad = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general',
+                     scenario_weights_identity(load_scenario('general-lattice')))
+    bad = subprocess.run([sys.executable, '-m', 'ibnlf_ros.offline.warmstart', 'general-lattice',
                           '--set', 'nn.basis=lattice'], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode != 0 and "'lattice'" in bad.stderr and 'nn.basis' in bad.stderr
     with pytest.raises(ValueError, match='KEY=VALUE'):
-        with_settings(load_scenario('general'), ['gamma'])
+        with_settings(load_scenario('general-lattice'), ['gamma'])

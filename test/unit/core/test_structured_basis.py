@@ -248,3 +248,16 @@ def test_learning_table_columns():
     assert all(np.isfinite(list(c.values())).all() for c in t['late_rms'].values())
     assert t['late_rms']['ctc'][specs[0][0]] < 1e-3      # the arm starts on the reference
     assert 'circle-0.0' in format_table(t)
+
+
+def test_learning_off_is_the_papers_adaptation_whatever_the_preset_freezes():
+    """The learning table's "off" column: the paper's NN, Gamma and sigma, adapting at any
+    error, also for general, which stops adapting at 0.1 m of error (adaptation_max_error)."""
+    from ibnlf_ros.offline.references import learning_off
+    from ibnlf_ros.scenario import load_scenario
+    sc = load_scenario('general')
+    assert sc.controller_params.adaptation_max_error == 0.1
+    off = learning_off(sc).controller_params
+    assert off.adaptation_max_error == 0.0 and off.nn.basis == 'rbf'
+    assert off.nn.nodes == 512 and off.gamma.tolist() == [100.0] * 3
+    assert off.kz.tolist() == sc.controller_params.kz.tolist()      # the same law and gains
