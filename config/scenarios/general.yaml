@@ -4,9 +4,10 @@
 # are linear in the tip mass, gravity, the joint inertias and the joints' viscous and Coulomb
 # friction, so what one reference teaches holds on another (a warm start halves the start of
 # every other reference of the suite). Gamma, sigma, a_s, the factor clip and v_s were chosen
-# on the seed-1 warm-start pairs of ibnlf_ros/offline/references.py and checked on seed 2, which
-# chose nothing (docs/scenarios.md); kz, kw, the plant and the reference are the paper's, as in
-# tuned.yaml. The lattice design that was "general" until 2026-12-25 is general-lattice.yaml.
+# on the seed-1 warm-start pairs of ibnlf_ros/offline/references.py (v_s also on the seed-1
+# learning table) and checked on seed 2, which chose nothing (docs/scenarios.md); kz, kw, the
+# plant and the reference are the paper's, as in tuned.yaml. The lattice design that was
+# "general" until 2026-12-25 is general-lattice.yaml.
 /**:
   ros__parameters:
     scenario: 'general'
@@ -31,7 +32,7 @@ ibnlf_controller:
     adaptation_max_error: 0.1           # [m]
     nn:
       basis: 'regressor_shared'         # the rigid-body regressor, one theta (R3)
-      velocity_scale: 1.5               # v_s [m/s, rad/s]: about the joints' speeds
+      velocity_scale: 1.5               # v_s [m/s, rad/s]: about the joints' speeds (1: a tour 2.5 mm)
       acceleration_scale: 3.0           # a_s [m/s^2]
       friction_width: 0.02              # eps_f [rad/s, m/s]
       factor_limit: 10.0                # clip factors: bounded S near the keep-out cylinder

@@ -284,6 +284,16 @@ class ControllerNode(LifecycleNode):
                     return
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return self._configure()
+        except Exception as exc:        # a bug, not an input: say where, stay unconfigured
+            import traceback
+            where = traceback.extract_tb(exc.__traceback__)[-1]
+            self.get_logger().error(f'configure failed: internal error {type(exc).__name__}: '
+                                    f'{exc} ({where.filename}:{where.lineno})')
+            return _S.FAILURE
+
+    def _configure(self) -> TransitionCallbackReturn:
         if self.kinematics is None:
             self.get_logger().error('configure failed: no robot model yet (robot urdf: give '
                                     'robot_description, robot_description_file, or publish '
@@ -325,10 +335,12 @@ class ControllerNode(LifecycleNode):
             self._pending_event = None
         self._publish_box(params)
         nn = params.nn
+        # l from the parameters: the compiled path's core has no numpy basis to ask
+        size = nn.feature_count(self.kinematics.n)
         basis = (f'{nn.nodes} RBF nodes ({nn.centers})' if nn.basis == 'rbf' else
-                 f'structured basis, lattice {list(nn.lattice)}, l = {core.rbf.size}'
+                 f'structured basis, lattice {list(nn.lattice)}, l = {size}'
                  if nn.basis == 'structured' else
-                 f'{nn.basis} basis (the RRP arm\'s rigid-body regressor), l = {core.rbf.size}')
+                 f'{nn.basis} basis (the RRP arm\'s rigid-body regressor), l = {size}')
         start = (f'W_hat and p_hat from {self._weights_path(source)}' if source else
                  f'W_hat(0) = weight_initial = {params.weight_initial:g}')
         self.get_logger().info(f'configured: law {values["law"]}, joints {self.joints}, '

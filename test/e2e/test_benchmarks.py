@@ -24,7 +24,7 @@ def test_benchmark_command_prints_figures_with_their_baselines():
     gen = doc['general']                   # the node step with general, C against numpy
     assert {'median_us', 'p99_us'} <= set(gen['node_step']['general'])
     assert gen['node_step']['ratio_general_to_tuned'] > 0
-    assert gen['node_step']['general_features'] == 3 * 11 * 11 * 19
+    assert gen['node_step']['general_features'] == 11       # general's regressor, one theta
     for case in ('one_robot', 'batch'):
         assert gen['engines'][case]['ratio_c_to_numpy'] > 0
     assert 'bench: core step' in r.stderr                        # progress

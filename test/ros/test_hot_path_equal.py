@@ -23,10 +23,25 @@ SAMPLES = 160
 pytestmark = pytest.mark.ros
 
 
-def run(ros, tmp_path, monkeypatch, hot_path):
+# general's network (config/scenarios/general.yaml): the rigid-body regressor with one theta,
+# no adaptation while a brake acts or while ||z|| >= adaptation_max_error; 0.27 m here, so
+# that these states (||z|| about 0.24-0.29 m from the reference) adapt on some samples and
+# not on others
+REGRESSOR = ('nn.basis:=regressor_shared', 'gamma:=[300.0, 300.0, 300.0]',
+             'sigma:=[0.0003, 0.0003, 0.0003]', 'nn.velocity_scale:=1.5',
+             'nn.acceleration_scale:=3.0', 'nn.factor_limit:=10.0',
+             'adaptation_freeze:=brakes', 'adaptation_max_error:=0.27')
+
+# general-lattice's kind of network, smaller: the structured basis on a 2 x 4 x 4 lattice
+LATTICE = ('nn.basis:=structured', 'nn.lattice:=[2, 4, 4]', 'gamma:=[2000.0, 2000.0, 2000.0]',
+           'sigma:=[0.00001, 0.00001, 0.00001]',
+           'nn.factor_limit:=3.0', 'adaptation_freeze:=brakes')
+
+
+def run(ros, tmp_path, monkeypatch, hot_path, params=()):
     monkeypatch.setattr(rosutil, 'HOT_PATH', hot_path)
     (tmp_path / hot_path).mkdir()
-    rig = Rig(ros, tmp_path / hot_path, f'state_decimation:={DECIMATION}')
+    rig = Rig(ros, tmp_path / hot_path, f'state_decimation:={DECIMATION}', *params)
     states = []
     sub = rig.ros.node.create_subscription(JointState, '/ibnlf_controller/controller_state',
                                            states.append, 1000)
@@ -65,10 +80,15 @@ def run(ros, tmp_path, monkeypatch, hot_path):
     return out, shown
 
 
+@pytest.mark.parametrize('network', ['rbf', 'regressor', 'lattice'])
 def test_compiled_and_python_commands_are_equal_on_the_same_states(ros, tmp_path,
-                                                                   monkeypatch):
-    py, py_states = run(ros, tmp_path, monkeypatch, 'python')
-    c, c_states = run(ros, tmp_path, monkeypatch, 'compiled')
+                                                                   monkeypatch, network):
+    """The node's default RBF network, general's regressor (REGRESSOR) and a structured
+    lattice (LATTICE; until 2026-12-25 the compiled node could not configure either: it asked
+    its core for a numpy basis it does not have)."""
+    params = {'rbf': (), 'regressor': REGRESSOR, 'lattice': LATTICE}[network]
+    py, py_states = run(ros, tmp_path, monkeypatch, 'python', params)
+    c, c_states = run(ros, tmp_path, monkeypatch, 'compiled', params)
     assert sorted(py) == sorted(c) and len(py) == SAMPLES
     a = np.array([py[t] for t in sorted(py)])
     b = np.array([c[t] for t in sorted(c)])

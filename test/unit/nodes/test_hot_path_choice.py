@@ -8,13 +8,18 @@ import pytest
 from ibnlf_ros.nodes import rt_build
 from ibnlf_ros.nodes.compiled import choose
 
-BASE = {'hot_path': 'compiled', 'robot': 'rrp', 'law': 'iblf', 'box_center': [0.0, 0.0, 0.0]}
+BASE = {'hot_path': 'compiled', 'robot': 'rrp', 'law': 'iblf', 'box_center': [0.0, 0.0, 0.0],
+        'nn.basis': 'rbf'}
 
 
 @pytest.mark.parametrize('change,reason', [
     ({'robot': 'urdf'}, "runs the RRP arm only (robot rrp), got robot 'urdf'"),
     ({'law': 'blf'}, "runs law iblf only, got law 'blf'"),
     ({'box_center': [0.1, 0.0, 0.0]}, 'box_center [0.1, 0.0, 0.0]'),
+    # of the regressor bases the C step has general's, regressor_shared, only
+    ({'nn.basis': 'regressor'}, 'no nn.basis regressor (of the regressor bases, '
+                                'regressor_shared only)'),
+    ({'nn.basis': 'regressor_axes'}, 'no nn.basis regressor_axes'),
 ])
 def test_compiled_where_it_cannot_run_is_an_error_and_auto_falls_back(change, reason):
     kind, why = choose({**BASE, **change})
