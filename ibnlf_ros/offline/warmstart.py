@@ -23,8 +23,8 @@ directions of motion than one reference covers.
 ``python -m ibnlf_ros.offline.warmstart [SCENARIO] [--seed 1] [--per-kind 1] [--set KEY=VALUE]``
 prints the JSON (the pairs, the ratios, their median and worst, ``target_met``). ``--set``
 (repeatable) overrides one controller parameter of the scenario, its value read as YAML
-(``--set nn.basis=regressor_shared --set gamma=[1000,1000,1000]``): a variant of a preset
-measured without copying its file.
+(``general-lattice --set nn.basis=regressor_shared --set gamma=[1000,1000,1000]``): a variant
+of a preset measured without copying its file.
 """
 
 from __future__ import annotations
@@ -212,8 +212,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='warmstart', description=__doc__.split('\n\n')[0])
     ap.add_argument('scenario', nargs='?', default='general',
                     help='scenario name or file (default general)')
-    ap.add_argument('--seed', type=int, default=1, help='suite seed (default 1: not the '
-                    'seed-0 draws general was chosen on)')
+    ap.add_argument('--seed', type=int, default=1, help='suite seed (default 1: the pairs '
+                    'general was chosen on; seed 2 chose nothing)')
     ap.add_argument('--per-kind', type=int, default=1)
     ap.add_argument('--kinds', default=','.join(KINDS))
     ap.add_argument('--learn', type=float, default=20.0, help='learning run [s]')

@@ -16,16 +16,17 @@ the state into arrays; the noise drawn in numpy from the plant's generator, in b
 order the numpy path draws it (``run``); and the log and summary of ``simulate_batch``
 (``finish``; the summary through ``RunSummary.from_engine``, the same keys as the numpy
 path's accumulator). The numpy path stays the readable reference;
-``test/integration/test_c_engine.py`` holds the engine to 1e-9 on the ``paper``, ``tuned``
-and ``general`` scenarios and on runs where the safety filter of ``saturation`` acts.
+``test/integration/test_c_engine.py`` holds the engine to 1e-9 on the ``paper``, ``tuned``,
+``general`` and ``general-lattice`` scenarios and on runs where the safety filter of
+``saturation`` acts.
 
 What is compiled, each beside the reference it mirrors:
 
 - ``axis`` = ``iblf.axis_terms`` on floats (``_pieces``, ``_T``, ``_rho_bar_partials_from``);
 - ``step`` = ``IblfController.step`` for one robot, including the barrier-first allocation,
-  the brakes, the tracking yield and the push-back of ``saturation``, with either basis
-  (``nn.basis`` rbf: ``RBFNetwork``; structured: ``StructuredBasis``, the ``general``
-  preset);
+  the brakes, the tracking yield and the push-back of ``saturation``, with any of three bases
+  (``nn.basis`` rbf: ``RBFNetwork``; structured: ``StructuredBasis``, ``general-lattice``;
+  regressor_shared: ``RegressorBasis`` with one theta, the ``general`` preset);
 - ``accel`` / the RK4 loop = ``RRPDynamics._accel`` and ``integrator.rk4_hold``.
 
 Supported: the RRP arm and the iBLF law (the baselines run on the numpy path), any reference

@@ -6,10 +6,11 @@
  *   fk_jac      = RRPKinematics: forward kinematics and Jacobian
  *   accel       = RRPDynamics._accel, LDL^T with M23 = 0
  *   rk4         = integrator.rk4_hold for one arm
- *   step        = IblfController.step for one robot: the adaptation, the NN layer (the RBF
- *                 or the structured basis), the barrier-first allocation, the brakes, the
- *                 tracking yield, the push-back
+ *   step        = IblfController.step for one robot: the adaptation, the NN layer (the RBF,
+ *                 the structured basis or the regressor with one theta), the barrier-first
+ *                 allocation, the brakes, the tracking yield, the push-back
  *   structured_factors = StructuredBasis's scalar path: the per-axis Gaussians and v
+ *   regressor_factors  = RegressorBasis._one (nn.basis regressor_shared): the S_i per axis
  *   ibnlf_block = samples k0 .. k0 + nsteps - 1 for every robot
  * Compiled by clib.py (beside this file) with the C compiler (-O2, no -ffast-math: IEEE
  * semantics as numpy's) and called through ctypes. Arrays are C-contiguous doubles, int64
@@ -17,7 +18,8 @@
  *
  * The constants of a run come as named records, each mirrored field for field by a
  * ctypes.Structure of the same name in clib.py and filled by name in batch.prepare:
- *   IblfParams  the controller's gains, limits and safety-filter constants
+ *   IblfParams  the controller's gains, limits and safety-filter constants (and the
+ *               regressor's scales: it has no layout record)
  *   PlantParams the simulated arm's model, its effort clip and its integrator
  *   RbfLayout   the RBF network's centres and their factored form (nn.basis rbf)
  *   StructuredLayout the structured basis's lattice and factor scales (nn.basis structured,
