@@ -188,6 +188,14 @@ class ControllerParams:
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
             raise ParameterError(f'adaptation_max_error must be a finite number >= 0 [m], '
                                  f'got {v!r}')
+        if self.nn.basis == 'regressor_shared' and not (
+                np.all(self.gamma == self.gamma[0]) and np.all(self.sigma == self.sigma[0])):
+            # here, not only in IblfController: the compiled step (engine.c) would adapt three
+            # thetas without a word, and a live set would be refused only inside the sample
+            raise ParameterError(f'nn.basis {self.nn.basis} adapts one parameter vector for '
+                                 f'every axis: gamma and sigma must be the same on all three, '
+                                 f'got gamma {self.gamma.tolist()}, sigma '
+                                 f'{self.sigma.tolist()}')
         if not (isinstance(self.adaptation_freeze, str)
                 and self.adaptation_freeze in ADAPTATION_FREEZE):
             raise ParameterError(f'adaptation_freeze must be one of '
@@ -283,22 +291,12 @@ class IblfController:
         self.frozen = False
 
     def _new_state(self, params: ControllerParams) -> AdaptiveState:
-        self._check_shared(params)
         st = AdaptiveState(params, self.batch, self.rbf.size)
         if getattr(self.rbf, 'per_axis', False):
             st.per_axis = True
             st.shared = bool(getattr(self.rbf, 'shared', False))
             st.reset()
         return st
-
-    def _check_shared(self, params: ControllerParams) -> None:
-        if getattr(self.rbf, 'shared', False) and not (
-                np.all(params.gamma == params.gamma[0])
-                and np.all(params.sigma == params.sigma[0])):
-            raise ParameterError(f'nn.basis {params.nn.basis} adapts one parameter vector for '
-                                 f'every axis: gamma and sigma must be the same on all three, '
-                                 f'got gamma {params.gamma.tolist()}, sigma '
-                                 f'{params.sigma.tolist()}')
 
     def _set(self, params: ControllerParams) -> None:
         self.params = params
@@ -350,8 +348,7 @@ class IblfController:
         if params.nn != self.params.nn:
             self._set(params)
             self.state = self._new_state(params)
-        else:
-            self._check_shared(params)
+        else:           # (one theta's equal gains: checked by ControllerParams)
             self.params = params
             self.state.params = params
             self._lists(params)

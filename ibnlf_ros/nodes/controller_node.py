@@ -288,9 +288,12 @@ class ControllerNode(LifecycleNode):
             return self._configure()
         except Exception as exc:        # a bug, not an input: say where, stay unconfigured
             import traceback
-            where = traceback.extract_tb(exc.__traceback__)[-1]
+            frames = traceback.extract_tb(exc.__traceback__)
+            # the deepest frame of this package, not numpy's or ctypes'
+            where = next((f for f in reversed(frames) if 'ibnlf_ros' in f.filename), frames[-1])
             self.get_logger().error(f'configure failed: internal error {type(exc).__name__}: '
                                     f'{exc} ({where.filename}:{where.lineno})')
+            self.on_cleanup(None)       # nothing half-configured stays behind
             return _S.FAILURE
 
     def _configure(self) -> TransitionCallbackReturn:

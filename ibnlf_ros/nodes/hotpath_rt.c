@@ -43,8 +43,8 @@
 /* One model: what a parameter set (and the weights) is for the step. Mirrored by rt.py. */
 typedef struct {
     IblfParams P;
-    const RbfLayout *net;        /* NULL for the structured basis */
-    const StructuredLayout *lat; /* NULL for the RBF basis */
+    const RbfLayout *net;        /* NULL for the structured basis and the regressor */
+    const StructuredLayout *lat; /* NULL for the RBF basis and the regressor */
     const u8 *same;
     double *E;
     double *W, *p_hat, *S_prev, *om_prev, *dp_prev; /* the adaptive state */

@@ -335,8 +335,10 @@ def learning_rows(learning: dict) -> list:
 
 
 def learning_markdown(spec: StudySpec, rows: list, duration: float) -> str:
-    held = ('' if spec.seed != 0 else ' Seed 0 draws the references the `general` preset was '
-            'tuned on: use another seed for held-out references.')
+    held = {0: ' Seed 0 draws the references `general-lattice` was tuned on: use another '
+                'seed for held-out references.',
+            1: ' Seed 1 draws the references the `general` preset was chosen on: seed 2 '
+               'holds references out.'}.get(spec.seed, '')
     lines = [f'## learning: late RMS ‖z‖ (the last {min(4.0, duration):g} s of {duration:g} s), '
              f'{spec.learning} references of seed {spec.seed}, start on the reference, effort '
              f'limits '

@@ -51,6 +51,7 @@ def batch_agrees(sc, seed: int, track: int) -> None:
     b = simulate_batch_fast(*args, track=track, engine='c')
     agree(a, b)
     assert np.allclose(a['summary']['track_x'], b['summary']['track_x'], rtol=0, atol=1e-9)
+    return a
 
 
 def test_tuned_batch_from_random_starts_matches_the_numpy_path(tuned):
@@ -114,7 +115,7 @@ def test_lattice_batch_from_random_starts_matches_the_numpy_path(lattice):
 
 def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
     """The regressor basis with one theta (nn.basis regressor_shared, general): from the
-    paper's start the tracking error is above adaptation_max_error for the first 0.3 s (no
+    paper's start the tracking error is above adaptation_max_error for the first 0.4 s (no
     adaptation), then theta learns; the numpy path's one robot takes RegressorBasis._one."""
     from ibnlf_ros.offline.simulate import choose_engine
     assert general.controller_params.nn.basis == 'regressor_shared'
@@ -127,16 +128,28 @@ def test_general_one_robot_from_the_paper_start_matches_the_numpy_path(general):
     agree(a, b)
 
 
+def _adapting(general):
+    """general adapting at any error: from random starts ||z|| stays above its
+    adaptation_max_error of 0.1 m, which would leave W at 0 and the regressor untested."""
+    return dataclasses.replace(general, controller=dict(general.controller,
+                                                        adaptation_max_error=0.0))
+
+
 def test_general_batch_from_random_starts_matches_the_numpy_path(general):
-    """20 robots (two threads) on the numpy path's batched regressor (``np.linalg``)."""
-    batch_agrees(general.with_duration(0.3), seed=5, track=3)
+    """20 robots (two threads) on the numpy path's batched regressor (``np.linalg``), the
+    weights adapting (the one-robot test above has the error freeze act). 0.1 s: the loop
+    grows rounding differences fast here, numpy's own batched and one-robot paths (LAPACK
+    against the adjugate) are 4e-5 N apart after 0.2 s on robot 14."""
+    a = batch_agrees(_adapting(general).with_duration(0.1), seed=5, track=3)
+    assert np.min(np.max(a['weight_norms'], axis=0)) > 1.0      # every robot learned
 
 
 @pytest.mark.parametrize('name', ['general', 'general-lattice'])
 def test_general_under_limits_and_noise_matches_the_numpy_path(name, general, lattice):
     """Limits of 30 and measurement noise (the Coulomb factors tanh(dq / eps_f) see the
-    noisy joint velocities), with step disturbances that push some runs out of the box."""
-    sc = with_limits({'general': general, 'general-lattice': lattice}[name], 30.0,
+    noisy joint velocities), with step disturbances that push some runs out of the box; the
+    weights adapt where no limit or brake stops them."""
+    sc = with_limits({'general': _adapting(general), 'general-lattice': lattice}[name], 30.0,
                      (1e-4, 1e-3), 0.4, seed=3)
     draws = draw_feasible(sc.with_duration(1.0), 3, seed=3)
     d = 10.0 * draws['d']
@@ -145,6 +158,7 @@ def test_general_under_limits_and_noise_matches_the_numpy_path(name, general, la
     b = simulate_batch_fast(*args, step_disturbance=(d, draws['t_on'], draws['t_off']),
                             engine='c')
     assert np.count_nonzero(a['saturated']) > 20 and np.max(a['shortfall']) > 0.0
+    assert np.max(a['weight_norms']) > 0.1
     agree(a, b)
 
 

@@ -101,6 +101,12 @@ def test_compiled_and_python_commands_are_equal_on_the_same_states(ros, tmp_path
     want = stamps[DECIMATION - 1::DECIMATION]
     assert sorted(py_states) == want, 'python: every third sample, stamped with its state'
     assert sorted(c_states) == want, 'compiled: every third sample, stamped with its state'
+    # the network learned on both paths (with REGRESSOR's 0.27 m, frozen between, too)
+    wn = STATE_LABELS.index('weight_norms.x')
+    norms = np.array([c_states[t][1][wn] for t in want])
+    assert norms.max() > 0.0, network
+    if network == 'regressor':          # frozen where ||z|| >= 0.27: some steps keep W
+        assert np.count_nonzero(np.diff(norms[:15]) == 0.0) > 0, norms[:15]
     for t in want:
         assert py_states[t][0] == c_states[t][0] == STATE_LABELS
         u, v = py_states[t][1], c_states[t][1]

@@ -122,8 +122,9 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
     run: ``run`` advances it, ``finish`` turns it into the log): the constants as the records
     ``params`` (``clib.IblfParams``), ``plant`` (``clib.PlantParams``) and the network:
     ``net`` (``clib.RbfLayout``, pointing into arrays the record keeps alive) for nn.basis
-    rbf, or ``lattice`` (``clib.StructuredLayout``) for nn.basis structured, the other None;
-    the state and the outputs as arrays."""
+    rbf, or ``lattice`` (``clib.StructuredLayout``) for nn.basis structured, the other None
+    (both None for regressor_shared, whose scales are in ``params``); the state and the
+    outputs as arrays."""
     from . import clib
     if drop_every or delay_steps:
         raise NotImplementedError('the compiled engine has no lost states or delays')
@@ -155,7 +156,8 @@ def prepare(sc, q0=None, dq0=None, payloads=None, batch=None, record: bool = Tru
         raise NotImplementedError(f'the compiled engine assumes the plant l1 ({dyn.l1}) of the '
                                   f'controller ({kin.l1})')
     # the NN's records (one.layer: the node's hot path packs the same); S_prev holds the
-    # previous sample's S (rbf) or the factors S is rebuilt from (structured)
+    # previous sample's S (rbf; the three S_i of regressor_shared) or the factors S is rebuilt
+    # from (structured)
     net, lattice, nodes, s_row, _, _, scale = layer(p, kin)
     params = params_record(p, kin, scale)     # the controller's record, as the node's
     ref = sc.make_reference()

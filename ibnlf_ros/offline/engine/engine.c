@@ -486,11 +486,12 @@ typedef struct {
 } StepOut;
 
 /* IblfController.step for robot i (batch semantics) with the controller P, the NN (the
- * structured basis lat, or when lat is NULL the RBF network net; same[j]: RBF node j's centre
- * indices are node j-1's) and the arm's l1. S is robot i's previous S (RBF) or the factors it
- * is rebuilt from (structured). E is the scratch of either layer. flags: saturated,
- * violation, limited (the nominal command J^T tau_x exceeds a limit: tau_unsaturated of the
- * numpy path). */
+ * regressor when P->regressor, net and lat then NULL; else the structured basis lat, or when
+ * lat is NULL the RBF network net; same[j]: RBF node j's centre indices are node j-1's) and
+ * the arm's l1. S is robot i's previous S (RBF; the regressor's three S_i, 3 x 11) or the
+ * factors it is rebuilt from (structured). E is the scratch of the RBF or structured layer.
+ * flags: saturated, violation, limited (the nominal command J^T tau_x exceeds a limit:
+ * tau_unsaturated of the numpy path). */
 static void step(i64 i, const double *qm, const double *dqm, const double *xd,
                  const double *dxd, const double *ddxd, double h, double *Wi, double *p_hat,
                  double *S, double *om_prev, double *dp_prev, u8 *active, const IblfParams *P,
@@ -504,7 +505,8 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
     /* forward Euler of (22)-(23) with the previous derivative. The weights are updated in
        the same pass over the nodes that evaluates the new S and W^T S (one pass instead of
        _step's two); every element and every sum sees the same operations in the same
-       order as there, so the results are the same to the bit. */
+       order as there, so the results are the same to the bit (the regressor's: to rounding,
+       numpy sums its S_i with BLAS dots and einsum). */
     int upd = h > 0.0 && active[i];
     double fw[3] = {1.0, 1.0, 1.0}, ho[3] = {0.0, 0.0, 0.0}, hgs[3] = {0.0, 0.0, 0.0};
     if (upd) {
@@ -783,14 +785,15 @@ static void step(i64 i, const double *qm, const double *dqm, const double *xd,
 }
 
 /* _block: samples k0 .. k0 + nsteps - 1 for every robot; status[i] = k + 1 where robot i
- * diverged. The controller P, the NN (the structured basis lat, or when lat is NULL the RBF
- * network net; net may be NULL with lat) and the plant pl are the records above; m3s
- * (n,) is each robot's payload mass m3. Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3);
- * W (n, 3, l), l = lat->size or net->nodes; S_prev (n, l) the previous S (RBF), or (n,
- * n1 + n2 + n3 + factors) its factors (structured); refs (steps + 1, 3, 3); noise_q, noise_v (nsteps, n,
- * 3); dist (n, 3), t_on, t_off (n,); sums (2, n, 3); peaks (6, n, 3); counts (2, n); rec
- * (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out (2, steps + 1, 3). Runs robots
- * i0 .. i1 - 1; returns -1 when out of memory. */
+ * diverged. The controller P, the NN (the regressor when P->regressor, net and lat NULL; else
+ * the structured basis lat, or when lat is NULL the RBF network net; net may be NULL with
+ * lat) and the plant pl are the records above; m3s (n,) is each robot's payload mass m3.
+ * Shapes: q, dq, tau, p_hat, om_prev, dp_prev (n, 3); W (n, 3, l), l = lat->size,
+ * net->nodes or REG_FACTORS; S_prev (n, l) the previous S (RBF), (n, 3 l) (the regressor),
+ * or (n, n1 + n2 + n3 + factors) its factors (structured); refs (steps + 1, 3, 3); noise_q,
+ * noise_v (nsteps, n, 3); dist (n, 3), t_on, t_off (n,); sums (2, n, 3); peaks (6, n, 3);
+ * counts (2, n); rec (12, rec_k, n, 3); rec_flags (2, rec_k, n); track_out (2, steps + 1, 3).
+ * Runs robots i0 .. i1 - 1; returns -1 when out of memory. */
 int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, double *dq,
                 double *tau, double *W, double *p_hat, double *S_prev, double *om_prev,
                 double *dp_prev, u8 *active, const double *m3s, const IblfParams *P,
@@ -932,9 +935,10 @@ int ibnlf_block(i64 k0, i64 nsteps, i64 steps, i64 dt_ns, i64 n, double *q, doub
 /* ---- one robot, one sample: the controller node's compiled hot path ------------------------
  * ibnlf_step_one = IblfController.step for one robot (batch 1) through the same `step` as
  * _block, plus what the node's diagnostics and Supervisor.after_step read. The adaptive state
- * is the caller's: W (3, l), p_hat (3,), S_prev (l,) or the structured factors, om_prev,
- * dp_prev (3,), active (1,); same (l,) and E (the layer's scratch) as in _block. frozen: no
- * adaptation step, and none pending after (IblfController.frozen). dt: the measured interval
+ * is the caller's: W (3, l), p_hat (3,), S_prev (l,), (3 l,) (regressor) or the structured
+ * factors, om_prev, dp_prev (3,), active (1,); same (l,) and E (the layer's scratch) as in
+ * _block. frozen: no adaptation step, and none pending after (IblfController.frozen). dt: the
+ * measured interval
  * (<= 0: no adaptation step; above max_adaptation_dt: capped). Returns 0, or 1 when x_ref
  * leaves the box |x_d,i| < kc_i (IblfController's ReferenceError_; nothing changed), or 2 for
  * a non-finite or implausible input (|v| >= 1e6; _check_plausible); both leave the state as

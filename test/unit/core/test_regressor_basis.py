@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from batch_check import one_equals_batched
 
-from ibnlf_ros.core.controller import IblfController
 from ibnlf_ros.core.errors import ParameterError
 from ibnlf_ros.core.kinematics import RRPKinematics
 from ibnlf_ros.core.rbf import RBFParams, make_basis
@@ -242,14 +241,16 @@ def test_shared_parameters_one_robot_equals_batched_and_rows_stay_equal():
     want = -1000.0 * (np.einsum('ni,nil->nl', st.omega, st.S)[:, None, :] + 1e-5 * st.W)
     np.testing.assert_allclose(st.pending_dW(), np.where(st.active[:, None, None], want, 0.0),
                                rtol=1e-12, atol=1e-12)
-    bad = controller_params_from({'nn.basis': 'regressor_shared', 'nn.velocity_scale': 3.0,
-                                  'gamma': [1000.0, 500.0, 1000.0], 'sigma': [1e-5] * 3})
-    with pytest.raises(ParameterError, match=r'gamma \[1000.0, 500.0, 1000.0\]'):
-        many.set_params(bad)                    # a live gain change is checked too
-    with pytest.raises(ParameterError, match='the same on all three'):
-        IblfController(controller_params_from({'nn.basis': 'regressor_shared',
-                                               'gamma': [1000.0, 10.0, 10.0],
-                                               'sigma': [1e-5] * 3}))
+    # one theta needs one Gamma and one sigma: refused by the parameters themselves, so no
+    # path (numpy, the C engine, the node's live sets) ever gets three
+    with pytest.raises(ParameterError, match=r'the same on all three, got gamma '
+                                             r'\[1000.0, 500.0, 1000.0\]'):
+        controller_params_from({'nn.basis': 'regressor_shared', 'nn.velocity_scale': 3.0,
+                                'gamma': [1000.0, 500.0, 1000.0], 'sigma': [1e-5] * 3})
+    with pytest.raises(ParameterError, match=r'sigma \[1e-05, 1e-05, 0.001\]'):
+        type(p)(**{**p.__dict__, 'sigma': np.array([1e-5, 1e-5, 1e-3])})
+    controller_params_from({'nn.basis': 'regressor_axes', 'gamma': [1000.0, 500.0, 1000.0],
+                            'sigma': [1e-5] * 3})          # a theta per axis: fine
 
 
 @pytest.mark.parametrize('basis', ['regressor_axes', 'regressor_shared'])
