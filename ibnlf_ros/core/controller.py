@@ -536,7 +536,12 @@ class IblfController:
         # frozen, and with adaptation_freeze 'brakes' none while a brake acts
         stop = (saturated | braking) if self._freeze_brakes else saturated
         if self._max_error > 0.0:       # ... and none while ||z|| >= adaptation_max_error
-            stop = stop | (np.sqrt(np.sum(z * z, axis=-1)) >= self._max_error)
+            if self.batch == 1:         # floats on the node's one-robot path (engine.c's order)
+                z0, z1, z2 = z[0].tolist()
+                far = np.array([math.sqrt(z0 * z0 + z1 * z1 + z2 * z2) >= self._max_error])
+            else:
+                far = np.sqrt(np.sum(z * z, axis=-1)) >= self._max_error
+            stop = stop | far
         if self.batch == 1:             # one robot: the same on floats
             active = np.array([not (self.frozen or stop[0] or violation[0])])
             st.dp = np.array([[o * t - sp * ph for o, t, sp, ph in zip(                 # (23)
